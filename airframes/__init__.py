@@ -1,8 +1,9 @@
 """Vehicle descriptions: JSBSim models plus the typed figures the autopilot and sensors use."""
 from airframes.spec import Airframe
+from common.errors import SflyError
 
 
-class AirframeError(Exception):
+class AirframeError(SflyError):
     """An airframe that does not exist or does not load."""
 
 

@@ -1,0 +1,295 @@
+"""The simulator side of PX4's HIL protocol (DESIGN.md contract 1).
+
+Per exchange the bridge sends ODOMETRY (motion capture, when due), HIL_GPS (when
+enabled and due), HIL_STATE_QUATERNION (ground truth, at the interval the
+autopilot asked for) and HIL_SENSOR (its `time_usec` is the autopilot's clock),
+then waits for one HIL_ACTUATOR_CONTROLS and advances the physics by one HIL
+period. Until the first HIL_ACTUATOR_CONTROLS arrives (PX4 boots for ~64 ms of
+sim time) it paces itself against the wall clock; an autopilot that clears the
+lockstep flag is run free against the wall clock with its latest controls.
+
+A silent autopilot is reported, never papered over: the physics holds at the
+current time (no zero commands are substituted), the bridge re-sends the last
+HIL_SENSOR and says so within `peer_timeout_s`.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import development as mavlink
+
+from airframes.spec import Airframe
+from bridge.fdm import FdmState, FlightDynamics
+from bridge.sensors import Barometer, Gps, Imu, Magnetometer, MotionCapture
+from common.clock import Every
+from common.config import SensorSwitches
+from common.errors import SflyError
+from common.mavlink_io import MavEndpoint
+
+log = logging.getLogger(__name__)
+
+# HIL_SENSOR.fields_updated
+ACCEL_BITS, GYRO_BITS, MAG_BITS = 0x7, 0x38, 0x1C0
+BARO_BITS = 0x200 | 0x800 | 0x1000     # abs pressure, pressure altitude, temperature: PX4 needs all three
+LOCKSTEP_FLAG = 1
+GPS_EPOCH_US = 1_767_225_600_000_000    # 2026-01-01T00:00:00Z: HIL_GPS time_usec is read as UTC
+
+# worst-case MAVLink 2 frame sizes on the wire: payload + 10 header + 2 CRC (unsigned)
+_FRAME_BYTES = {name: getattr(mavlink, f"MAVLink_{name.lower()}_message").unpacker.size + 12
+                for name in ("HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION", "ODOMETRY", "HIL_ACTUATOR_CONTROLS")}
+
+
+class BridgeError(SflyError):
+    """A bridge that cannot run as configured."""
+
+
+class AutopilotSilent(BridgeError):
+    """The autopilot stopped answering for longer than the bridge was told to wait."""
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    hil_rate_hz: int = 1000
+    physics_rate_hz: int = 1000
+    sensors: SensorSwitches = field(default_factory=SensorSwitches)
+    peer_timeout_s: float = 1.0        # wall time without HIL_ACTUATOR_CONTROLS before reporting
+    resend_after_s: float = 0.2        # re-send the pending HIL_SENSOR (a lossy UDP link may have eaten it)
+    sysid: int = 1
+    compid: int = 51                   # the simulator's component id, as PX4's Gazebo plugin uses
+
+
+def required_bytes_per_s(cfg: BridgeConfig, mocap_hz: int, gps_hz: int, truth_interval_us: int = 5000) -> float:
+    """Bytes per second the busier direction of the HIL link must carry."""
+    down = cfg.hil_rate_hz * _FRAME_BYTES["HIL_SENSOR"]
+    if cfg.sensors.mocap:
+        down += min(mocap_hz, cfg.hil_rate_hz) * _FRAME_BYTES["ODOMETRY"]
+    if cfg.sensors.gps:
+        down += min(gps_hz, cfg.hil_rate_hz) * _FRAME_BYTES["HIL_GPS"]
+    if truth_interval_us > 0:
+        down += min(1e6 / truth_interval_us, cfg.hil_rate_hz) * _FRAME_BYTES["HIL_STATE_QUATERNION"]
+    up = cfg.hil_rate_hz * _FRAME_BYTES["HIL_ACTUATOR_CONTROLS"]
+    return max(down, up)
+
+
+def check_link_capacity(cfg: BridgeConfig, baud: int | None, airframe: Airframe) -> None:
+    """Refuse a HIL rate that a serial line's baud rate cannot carry (8N1: 10 bits a byte, 80 % usable)."""
+    if baud is None:
+        return
+    need = required_bytes_per_s(cfg, airframe.sensors.mocap.rate_hz, airframe.sensors.gps.rate_hz)
+    have = 0.8 * baud / 10.0
+    if need > have:
+        fit = [r for r in (1000, 500, 250, 200, 100)
+               if cfg.physics_rate_hz % r == 0 and required_bytes_per_s(
+                   BridgeConfig(hil_rate_hz=r, physics_rate_hz=cfg.physics_rate_hz, sensors=cfg.sensors),
+                   airframe.sensors.mocap.rate_hz, airframe.sensors.gps.rate_hz) <= have]
+        hint = f"; use --hil-rate {fit[0]}" if fit else ""
+        raise BridgeError(f"HIL rate {cfg.hil_rate_hz} Hz needs {need / 1000:.1f} kB/s but {baud} baud carries "
+                          f"{have / 1000:.1f} kB/s{hint}")
+
+
+class HilBridge:
+    """One vehicle's world: JSBSim, sensors, and the HIL exchange with its autopilot."""
+
+    def __init__(self, airframe: Airframe, fdm: FlightDynamics, endpoint: MavEndpoint, cfg: BridgeConfig,
+                 seed: int):
+        if cfg.physics_rate_hz % cfg.hil_rate_hz:
+            raise BridgeError(f"HIL rate {cfg.hil_rate_hz} Hz must divide the physics rate {cfg.physics_rate_hz} Hz")
+        self.airframe = airframe
+        self.fdm = fdm
+        self.ep = endpoint
+        self.cfg = cfg
+        self.ticks_per_exchange = cfg.physics_rate_hz // cfg.hil_rate_hz
+        self._us_per_tick = 1_000_000 // cfg.physics_rate_hz
+        self.tick = 0
+        seeds = np.random.SeedSequence(seed).spawn(5)
+        rng = [np.random.default_rng(s) for s in seeds]
+        noisy = cfg.sensors.noise
+        s = airframe.sensors
+        self.imu = Imu(s.imu, cfg.hil_rate_hz, rng[0], noisy)
+        self.baro = Barometer(s.baro, rng[1], noisy)
+        self.mag = Magnetometer(s.mag, rng[2], noisy)
+        self.gps = Gps(s.gps, rng[3], noisy)
+        self.mocap = MotionCapture(s.mocap, rng[4], noisy)
+        self._baro_due = Every(self.baro.rate_hz)
+        self._mag_due = Every(self.mag.rate_hz)
+        self._gps_due = Every(self.gps.rate_hz if cfg.sensors.gps else 0)
+        self._mocap_due = Every(self.mocap.rate_hz if cfg.sensors.mocap else 0)
+        self._truth_due = Every(0)                     # off until the autopilot asks
+        self.controls = [0.0] * len(airframe.rotors)   # last motor commands received
+        self.armed = False
+        self.lockstep = None                           # unknown until the first HIL_ACTUATOR_CONTROLS
+        self.awaiting = False
+        self.exchanges = 0
+        self.silent_reports = 0
+        self._pending: list = []
+        self._sent_wall = 0.0
+        self._silent_since_wall: float | None = None
+        self._reported_silent = False
+        self.state: FdmState = fdm.state()
+
+    @property
+    def t_us(self) -> int:
+        return self.tick * self._us_per_tick
+
+    # ------------------------------------------------------------------ one exchange
+    def send_sensors(self) -> None:
+        """Sample the sensors at the current time and send this exchange's messages."""
+        st = self.state = self.fdm.state()
+        t = self.t_us
+        m = self.ep.mav
+        msgs = []
+        if self._mocap_due.due(t):
+            r = self.mocap.sample(st.p_ned_m, st.q_wxyz)
+            nan = float("nan")
+            msgs.append(m.odometry_encode(
+                t, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+                r.p_ned_m[0], r.p_ned_m[1], r.p_ned_m[2], list(r.q_wxyz),
+                nan, nan, nan, nan, nan, nan, [nan] * 21, [nan] * 21, 0,
+                mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100))
+        if self._gps_due.due(t):
+            g = self.gps.sample(st.lat_deg, st.lon_deg, st.alt_amsl_m, st.v_ned_mps)
+            vn, ve, vd = g.v_ned_mps
+            msgs.append(m.hil_gps_encode(
+                GPS_EPOCH_US + t, 3, int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),   # deg -> 1e7 deg
+                int(round(g.alt_amsl_m * 1000)), int(g.eph_m * 100), int(g.epv_m * 100),            # m -> mm, m -> cm
+                int(round(math.hypot(vn, ve) * 100)), int(round(vn * 100)), int(round(ve * 100)),   # m/s -> cm/s
+                int(round(vd * 100)), 65535, 12, 0, 0))
+        if self._truth_due.due(t):
+            msgs.append(self._truth_message(st, t))
+        imu = self.imu.sample(t, st.omega_frd_rps, st.f_frd_mps2)
+        bits = ACCEL_BITS | GYRO_BITS
+        mag = (0.0, 0.0, 0.0)
+        if self._mag_due.due(t):
+            mag = self.mag.sample(st.q_wxyz)
+            bits |= MAG_BITS
+        press_hpa = alt_m = temp_c = 0.0
+        if self._baro_due.due(t):
+            b = self.baro.sample(st.alt_amsl_m)
+            press_hpa, alt_m, temp_c = b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_degc
+            bits |= BARO_BITS
+        a, w = imu.accel_frd_mps2, imu.gyro_frd_rps
+        msgs.append(m.hil_sensor_encode(t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1], mag[2],
+                                        press_hpa, 0.0, alt_m, temp_c, bits, 0))
+        for msg in msgs:
+            self.ep.send(msg)
+        self._pending = msgs[-1:]            # the HIL_SENSOR, re-sent if the answer is slow
+        self.awaiting = True
+        self._sent_wall = time.monotonic()
+
+    def _truth_message(self, st: FdmState, t: int):
+        v = st.v_ned_mps
+        f = st.f_frd_mps2
+        q = st.q_wxyz
+        w = st.omega_frd_rps
+        # specific force -> milli-g, m/s -> cm/s, m -> mm
+        return self.ep.mav.hil_state_quaternion_encode(
+            t, [float(x) for x in q], float(w[0]), float(w[1]), float(w[2]),
+            int(round(st.lat_deg * 1e7)), int(round(st.lon_deg * 1e7)), int(round(st.alt_amsl_m * 1000)),
+            _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
+            _u16(np.linalg.norm(v) * 100), _u16(np.linalg.norm(v) * 100),
+            _i16(f[0] / 9.80665 * 1000), _i16(f[1] / 9.80665 * 1000), _i16(f[2] / 9.80665 * 1000))
+
+    def collect(self) -> bool:
+        """Read what the autopilot sent; True once this exchange's controls are in."""
+        for msg in self.ep.receive():
+            kind = msg.get_type()
+            if kind == "HIL_ACTUATOR_CONTROLS":
+                self._on_controls(msg)
+            elif kind == "COMMAND_LONG":
+                self._on_command(msg)
+        if not self.awaiting:
+            if self._reported_silent:
+                log.warning("autopilot on %s answering again (sim time %.3f s)", self.ep.link.url, self.t_us * 1e-6)
+                self._reported_silent = False
+            self._silent_since_wall = None
+        return not self.awaiting
+
+    def _on_controls(self, msg) -> None:
+        self.armed = bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        n = len(self.controls)
+        self.controls = [float(c) for c in msg.controls[:n]] if self.armed else [0.0] * n
+        self.lockstep = bool(msg.flags & LOCKSTEP_FLAG)
+        self.awaiting = False
+
+    def _on_command(self, msg) -> None:
+        result = mavlink.MAV_RESULT_UNSUPPORTED
+        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if int(msg.param1) == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
+                interval = int(msg.param2)
+                self._truth_due.set_interval_us(interval if interval > 0 else 0)
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
+        self.ep.send(self.ep.mav.command_ack_encode(msg.command, result, 0, 0,
+                                                    msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def advance(self) -> None:
+        """Apply the latest motor commands and step the physics by one HIL period."""
+        self.fdm.set_motor_commands(self.controls)
+        self.fdm.step(self.ticks_per_exchange)
+        self.tick += self.ticks_per_exchange
+        self.exchanges += 1
+        self.awaiting = False
+
+    # ------------------------------------------------------------------ silence handling
+    def check_peer(self) -> None:
+        """Called while waiting: report a silent autopilot once, re-send the pending sensors."""
+        now = time.monotonic()
+        if self._silent_since_wall is None:
+            self._silent_since_wall = self._sent_wall
+        waited = now - self._silent_since_wall
+        if waited >= self.cfg.peer_timeout_s and not self._reported_silent:
+            self.silent_reports += 1
+            self._reported_silent = True
+            log.error("autopilot not answering on %s: no HIL_ACTUATOR_CONTROLS for %.1f s (sim held at %.3f s)",
+                      self.ep.link.url, waited, self.t_us * 1e-6)
+        if now - self._sent_wall >= self.cfg.resend_after_s and self._pending:
+            for msg in self._pending:
+                self.ep.send(msg)
+            self._sent_wall = now
+
+    def run(self, duration_s: float | None, speed: float = 0.0, give_up_after_s: float | None = None,
+            should_stop=lambda: False, on_advance=None) -> None:
+        """Process mode: the bridge alone in its process, the autopilot across a real link."""
+        period_s = 1.0 / self.cfg.hil_rate_hz
+        t0_wall = time.monotonic()
+        t0_sim_us = self.t_us
+        end_us = None if duration_s is None else int(duration_s * 1e6)
+        while (end_us is None or self.t_us < end_us) and not should_stop():
+            self.send_sensors()
+            if self.lockstep is not False:
+                deadline_boot = time.monotonic() + period_s
+                while not self.collect():
+                    if self.lockstep is None and time.monotonic() >= deadline_boot:
+                        break     # booting autopilot: pace at the HIL rate without waiting
+                    self.ep.wait(min(0.05, self.cfg.resend_after_s))
+                    if self.lockstep is not None:
+                        self.check_peer()
+                        if (give_up_after_s is not None and self._silent_since_wall is not None
+                                and time.monotonic() - self._silent_since_wall > give_up_after_s):
+                            raise AutopilotSilent(f"autopilot on {self.ep.link.url} silent for {give_up_after_s:.0f} s")
+                    if should_stop():
+                        return
+            else:
+                self.collect()
+            if on_advance is not None:
+                on_advance(self)
+            self.advance()
+            # booting or free-running autopilots run against the wall clock; lockstep at `speed`
+            pace = speed if self.lockstep else 1.0
+            if pace > 0:
+                target = t0_wall + (self.t_us - t0_sim_us) * 1e-6 / pace    # absolute schedule
+                delay = target - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+
+def _i16(v: float) -> int:
+    return int(max(-32768, min(32767, round(v))))
+
+
+def _u16(v: float) -> int:
+    return int(max(0, min(65535, round(v))))

@@ -1,0 +1,132 @@
+"""Scenario files: typed, validated, written back into every run folder.
+
+A scenario is TOML. Unknown keys are errors (a typo must not silently fall back
+to a default). Figures without a key in the file take the defaults below.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.errors import SflyError
+
+
+class ScenarioError(SflyError):
+    """A scenario file that cannot be read or does not validate."""
+
+
+@dataclass(frozen=True)
+class Origin:
+    lat_deg: float = 47.397742       # PX4 SITL's default home (Zurich)
+    lon_deg: float = 8.545594
+    alt_amsl_m: float = 488.0
+
+
+@dataclass(frozen=True)
+class SensorSwitches:
+    noise: bool = True               # white noise and bias walk on every sensor
+    mocap: bool = True               # motion-capture pose to the FCU (ODOMETRY)
+    gps: bool = False                # HIL_GPS
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One scripted ground-station command, sent over MAVLink at a simulation time."""
+    t_s: float
+    command: str                     # arm | disarm | takeoff | land
+    altitude_m: float = math.nan     # takeoff: height above home; NaN = the autopilot's default
+
+    COMMANDS = ("arm", "disarm", "takeoff", "land")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "hover"
+    seed: int = 1
+    vehicles: int = 1
+    airframe: str = "firefly"
+    hil_rate_hz: int = 1000          # HIL exchange rate; 250 = PX4's
+    physics_rate_hz: int = 1000      # JSBSim tick and LLP rate
+    duration_s: float | None = 45.0
+    spacing_m: float = 3.0           # vehicles start in a row along east
+    origin: Origin = field(default_factory=Origin)
+    sensors: SensorSwitches = field(default_factory=SensorSwitches)
+    plan: tuple[PlanStep, ...] = (
+        PlanStep(1.0, "arm"),
+        PlanStep(1.5, "takeoff", 2.0),
+        PlanStep(38.0, "land"),
+    )
+
+    def validate(self) -> "Scenario":
+        if self.vehicles < 1 or self.vehicles > 32:
+            raise ScenarioError(f"vehicles = {self.vehicles}: must be 1..32")
+        for rate in (self.hil_rate_hz, self.physics_rate_hz):
+            if rate <= 0:
+                raise ScenarioError(f"rate {rate} Hz: must be positive")
+        if self.physics_rate_hz % self.hil_rate_hz:
+            raise ScenarioError(f"hil_rate_hz = {self.hil_rate_hz} must divide physics_rate_hz = {self.physics_rate_hz}")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise ScenarioError(f"duration_s = {self.duration_s}: must be positive")
+        for step in self.plan:
+            if step.command not in PlanStep.COMMANDS:
+                raise ScenarioError(f"plan: unknown command '{step.command}' (known: {', '.join(PlanStep.COMMANDS)})")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["plan"] = [dataclasses.asdict(s) for s in self.plan]
+        return d
+
+
+def _build(cls, data: dict, where: str):
+    """Construct dataclass `cls` from a TOML table, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{where}: expected a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
+    kwargs = {}
+    for name, value in data.items():
+        sub = {"origin": Origin, "sensors": SensorSwitches}.get(name) if cls is Scenario else None
+        if sub is not None:
+            kwargs[name] = _build(sub, value, f"{where}[{name}]")
+        elif cls is Scenario and name == "plan":
+            if not isinstance(value, list):
+                raise ScenarioError(f"{where}: plan must be an array of tables ([[plan]])")
+            kwargs[name] = tuple(_build(PlanStep, s, f"{where}[[plan]] #{i + 1}") for i, s in enumerate(value))
+        else:
+            kwargs[name] = value
+    try:
+        obj = cls(**kwargs)
+    except TypeError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        expect = {"int": int, "float": (int, float), "bool": bool, "str": str}.get(str(f.type))
+        if expect is not None and (not isinstance(v, expect) or (expect is int and isinstance(v, bool))):
+            raise ScenarioError(f"{where}: {f.name} = {v!r} must be of type {f.type}")
+    return obj
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    if path is None:
+        return Scenario().validate()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file {p} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario file {p}: {exc}") from None
+    data.setdefault("name", p.stem)
+    return _build(Scenario, data, str(p)).validate()
+
+
+def write_effective(scenario: Scenario, extra: dict, path: Path) -> None:
+    path.write_text(json.dumps({"scenario": scenario.to_dict(), **extra}, indent=2, default=str) + "\n")

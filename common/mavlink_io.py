@@ -1,0 +1,234 @@
+"""MAVLink 2 endpoint over a byte Link.
+
+Encoding uses pymavlink's generated ``development`` dialect (common + standard
++ in-development messages). Decoding uses that dialect's ``MAVLink.decode`` on
+frames this module cuts out of the byte stream itself, because pymavlink's own
+stream parser resynchronises badly: after a truncated frame it consumes the
+following good frame as the truncated one's tail and loses it. Here a frame
+that fails its CRC (or cannot be decoded) gives up only its first byte and the
+scan restarts right after that byte, so the next good frame is always found.
+
+Counters:
+    rx_messages       good messages returned by receive()
+    rx_bad_crc        candidate frames rejected: bad CRC, unknown message id
+                      (its CRC cannot be checked), bad signature, undecodable
+    rx_garbage_bytes  bytes skipped while looking for a magic byte, not
+                      counting the bytes of frames already counted as bad
+    tx_messages       messages handed to the link
+"""
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from typing import Callable
+
+from pymavlink.dialects.v20 import development as mavlink
+
+from common.errors import SflyError
+from common.links import Link
+from common.tlog import TlogWriter
+
+log = logging.getLogger(__name__)
+
+MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2   # 0xFD
+MAGIC_V1 = mavlink.PROTOCOL_MARKER_V1   # 0xFE
+_MAGIC = re.compile(b"[\xfd\xfe]")
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # 10-byte header + CRC
+_V1_OVERHEAD = mavlink.HEADER_LEN_V1 + 2     # 6-byte header + CRC
+
+_fastcrc_checked = False
+
+
+def check_fastcrc() -> None:
+    """Raise SflyError unless pymavlink computes its CRC with fastcrc."""
+    from pymavlink.generator import mavcrc
+
+    slow = (getattr(mavcrc, "mcrf4xx", None) is None
+            or "slow" in getattr(mavcrc.x25crc, "__name__", "slow")
+            or ("mcrf4xx" in vars(mavlink) and mavlink.mcrf4xx is None)
+            or "slow" in getattr(mavlink.x25crc, "__name__", "slow"))
+    if slow:
+        raise SflyError("pymavlink is running without fastcrc (3-5x slower): pip install fastcrc")
+
+
+class _LinkWriter:
+    """The 'file' pymavlink's MAVLink.send() writes packed packets to."""
+
+    def __init__(self, endpoint: "MavEndpoint") -> None:
+        self._endpoint = endpoint
+
+    def write(self, packet: bytes) -> None:
+        self._endpoint._write_packet(packet)
+
+
+class MavEndpoint:
+    """A MAVLink system/component speaking over one Link.
+
+    ``ep.send(ep.mav.heartbeat_encode(...))`` packs with this endpoint's
+    sysid/compid and sequence number; ``ep.mav.heartbeat_send(...)`` works too.
+    receive() never raises on bad input: garbage, truncated frames and bad
+    CRCs are skipped and counted. Both directions go to the tlog, if given,
+    stamped with clock_us() (default: wall clock, microseconds since epoch).
+    Each received message also gets ``_timestamp`` in seconds, as mavutil does.
+    """
+
+    def __init__(self, link: Link, *, sysid: int, compid: int,
+                 tlog: TlogWriter | None = None,
+                 clock_us: Callable[[], int] | None = None) -> None:
+        global _fastcrc_checked
+        if not _fastcrc_checked:
+            check_fastcrc()
+            _fastcrc_checked = True
+        if not 1 <= sysid <= 255:
+            raise SflyError(f"MAVLink sysid {sysid} is outside 1..255")
+        if not 0 <= compid <= 255:
+            raise SflyError(f"MAVLink compid {compid} is outside 0..255")
+        self.link = link
+        self.tlog = tlog
+        self.clock_us = clock_us or _wall_clock_us
+        self.mav = mavlink.MAVLink(_LinkWriter(self), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self._rxbuf = bytearray()
+        self._bad_until = 0          # rxbuf index up to which skipped bytes belong to a bad frame
+        self._tx_lock = threading.Lock()
+        self.rx_messages = 0
+        self.rx_bad_crc = 0
+        self.rx_garbage_bytes = 0
+        self.tx_messages = 0
+
+    @property
+    def sysid(self) -> int:
+        return self.mav.srcSystem
+
+    @property
+    def compid(self) -> int:
+        return self.mav.srcComponent
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack msg (sequence number, sysid, compid, CRC) and write it to the link."""
+        with self._tx_lock:
+            self.mav.send(msg)
+
+    def _write_packet(self, packet: bytes) -> None:
+        self.link.write(packet)
+        self.tx_messages += 1
+        if self.tlog is not None:
+            self.tlog.write(self.clock_us(), packet)
+
+    # ------------------------------------------------------------------ receive
+    def receive(self) -> list[mavlink.MAVLink_message]:
+        """Everything that has arrived, decoded; [] if nothing. Never blocks."""
+        data = self.link.read()
+        if not data:
+            return []
+        self._rxbuf += data
+        msgs = self._parse()
+        if msgs:
+            t_us = self.clock_us()
+            t_s = t_us * 1e-6
+            for m in msgs:
+                m._timestamp = t_s
+            if self.tlog is not None:
+                for m in msgs:
+                    self.tlog.write(t_us, m.get_msgbuf())
+            self.rx_messages += len(msgs)
+        return msgs
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the link has data (True) or timeout_s passes (False)."""
+        return self.link.wait_readable(timeout_s)
+
+    def _parse(self) -> list[mavlink.MAVLink_message]:
+        buf = self._rxbuf
+        n = len(buf)
+        pos = 0
+        bad_until = self._bad_until
+        garbage = 0
+        bad = 0
+        out = []
+        decode = self.mav.decode
+        search = _MAGIC.search
+        while pos < n:
+            found = search(buf, pos)
+            start = found.start() if found is not None else n
+            if start > pos:                                # skip to the magic byte
+                garbage += max(0, start - max(pos, bad_until))
+                pos = start
+                if found is None:
+                    break
+            remaining = n - start
+            if buf[start] == MAGIC_V2:
+                if remaining < 3:
+                    break
+                flags = buf[start + 2]
+                if flags & ~_SIGNED:                       # no such frame: the magic was noise
+                    if start >= bad_until:
+                        garbage += 1
+                    pos = start + 1
+                    continue
+                size = buf[start + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if flags & _SIGNED else 0)
+            else:
+                if remaining < 2:
+                    break
+                size = buf[start + 1] + _V1_OVERHEAD
+            if remaining < size:
+                break                                      # wait for the rest
+            frame = buf[start:start + size]
+            try:
+                msg = decode(frame)
+            except Exception as exc:                       # MAVError, struct.error, ...
+                msg, why = None, exc
+            else:
+                why = None
+                if isinstance(msg, (mavlink.MAVLink_unknown, mavlink.MAVLink_bad_data)):
+                    msgid = frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == MAGIC_V2 else frame[5]
+                    msg, why = None, f"unknown message id {msgid}"
+            if msg is None:
+                bad += 1
+                log.debug("%s: dropped frame: %s", self.link.url, why)
+                bad_until = max(bad_until, start + size)
+                pos = start + 1                            # resync right after the magic byte
+                continue
+            out.append(msg)
+            pos = start + size
+        if pos:
+            del buf[:pos]
+        self._bad_until = max(0, bad_until - pos)
+        self.rx_garbage_bytes += garbage
+        self.rx_bad_crc += bad
+        return out
+
+    # ------------------------------------------------------------------ misc
+    def stats(self) -> dict[str, int | str]:
+        return {
+            "url": self.link.url,
+            "rx_messages": self.rx_messages,
+            "rx_bad_crc": self.rx_bad_crc,
+            "rx_garbage_bytes": self.rx_garbage_bytes,
+            "tx_messages": self.tx_messages,
+            "rx_bytes": self.link.rx_bytes,
+            "tx_bytes": self.link.tx_bytes,
+            "tx_dropped_bytes": self.link.tx_dropped_bytes,
+        }
+
+    def close(self) -> None:
+        """Close the link. The tlog belongs to whoever opened it."""
+        self.link.close()
+
+    def __enter__(self) -> "MavEndpoint":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<MavEndpoint {self.sysid}/{self.compid} on {self.link.url!r}>"
+
+
+def _wall_clock_us() -> int:
+    return time.time_ns() // 1000

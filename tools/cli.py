@@ -1,0 +1,252 @@
+"""The `sfly` command line. Quiet when things go well; one line naming what is wrong when not."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+from common.errors import SflyError
+
+log = logging.getLogger("sfly")
+
+HIL_PORT = 4560            # PX4: the simulator listens on TCP 4560 + instance
+
+
+class _Stop:
+    """SIGINT/SIGTERM set a flag that the loops poll, so every run folder is closed properly."""
+
+    def __init__(self):
+        self.requested = False
+        signal.signal(signal.SIGINT, self._set)
+        signal.signal(signal.SIGTERM, self._set)
+
+    def _set(self, *_):
+        self.requested = True
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * verbose
+    logging.basicConfig(level=max(logging.DEBUG, level), format="%(levelname)s %(name)s: %(message)s")
+
+
+def _load_scenario(args):
+    from common.config import load_scenario
+
+    sc = load_scenario(args.scenario)
+    overrides = {}
+    if getattr(args, "vehicles", None) is not None:
+        overrides["vehicles"] = args.vehicles
+    if getattr(args, "hil_rate", None) is not None:
+        overrides["hil_rate_hz"] = args.hil_rate
+    if getattr(args, "seed", None) is not None:
+        overrides["seed"] = args.seed
+    if overrides:
+        import dataclasses
+        sc = dataclasses.replace(sc, **overrides).validate()
+    return sc
+
+
+# --------------------------------------------------------------------------- sim
+def cmd_sim(args) -> int:
+    from tools.sim import Simulation
+
+    sc = _load_scenario(args)
+    duration = args.duration if args.duration is not None else sc.duration_s
+    if args.duration is None and args.scenario is None and args.gcs not in (None, "none") and args.gcs_given:
+        duration = None            # a GCS is flying the vehicle: run until stopped
+    out = Path(args.out) if args.out else None
+    sim = Simulation(sc, gcs_url=args.gcs, out_dir=out, speed=args.speed)
+    stop = _Stop()
+    try:
+        sim.run(duration, should_stop=stop)
+    finally:
+        summary = sim.finish()
+    _print_summary(summary, out)
+    return 0
+
+
+def _print_summary(summary: dict, out: Path | None) -> None:
+    print(f"simulated {summary['sim_time_s']:.1f} s in {summary['wall_time_s']:.1f} s "
+          f"(real-time factor {summary['real_time_factor']:.1f})")
+    for v in summary["vehicles"]:
+        line = f"vehicle {v['sysid']}: max altitude {v['max_altitude_m']:.2f} m, final {v['final_altitude_m']:.2f} m, "
+        line += "armed" if v["armed_at_end"] else "disarmed"
+        h = v["hover"]
+        if h:
+            line += (f"; hover {h['from_s']:.0f}-{h['to_s']:.0f} s at {-h['target_ned_m'][2]:.1f} m: "
+                     f"RMS error {100 * h['rms_horizontal_m']:.1f} cm horizontal, {100 * h['rms_vertical_m']:.1f} cm vertical")
+        refused = [c for c in v["commands"] if c[2] != 0]
+        if refused:
+            line += f"; refused: {refused}"
+        print(line)
+    if out is not None:
+        print(f"run folder: {out}")
+
+
+# --------------------------------------------------------------------------- bridge
+def cmd_bridge(args) -> int:
+    import airframes
+    from bridge.fdm import FlightDynamics
+    from bridge.hil import BridgeConfig, HilBridge, check_link_capacity
+    from common import geodesy
+    from common.links import open_link
+    from common.mavlink_io import MavEndpoint
+    from common.tlog import TlogWriter
+
+    sc = _load_scenario(args)
+    af = airframes.load(sc.airframe)
+    url = args.autopilot or f"tcpin:0.0.0.0:{HIL_PORT + args.instance}"
+    sysid = args.instance + 1
+    cfg = BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz, sensors=sc.sensors,
+                       sysid=sysid, peer_timeout_s=args.peer_timeout)
+    link = open_link(url)
+    check_link_capacity(cfg, getattr(link, "baud", None), af)
+    o = sc.origin
+    fdm = FlightDynamics(af, lat0_deg=o.lat_deg, lon0_deg=o.lon_deg, alt0_amsl_m=o.alt_amsl_m,
+                         dt_s=1.0 / sc.physics_rate_hz)
+    tlog = None
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        tlog = TlogWriter(Path(args.out) / "hil.tlog")
+    ep = MavEndpoint(link, sysid=sysid, compid=cfg.compid, tlog=tlog)
+    bridge = HilBridge(af, fdm, ep, cfg, seed=sc.seed * 1000 + sysid)
+    duration = args.duration if args.duration is not None else None
+    stop = _Stop()
+    truth = []
+    t0 = time.monotonic()
+    try:
+        _run_bridge_recording(bridge, duration, args.speed, stop, truth)
+    finally:
+        if tlog:
+            tlog.close()
+        if args.out:
+            import numpy as np
+            from tools.recorder import write_tum
+            write_tum(Path(args.out) / "groundtruth.tum", np.array(truth).reshape(-1, 8))
+        link.close()
+    wall = time.monotonic() - t0
+    stats = ep.stats()
+    print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges, "
+          f"HIL link {json.dumps(stats)}")
+    return 0
+
+
+def _run_bridge_recording(bridge, duration, speed, stop, truth: list) -> None:
+    """Run the bridge, keeping ground truth at 100 Hz."""
+    def record(b):
+        if b.t_us % 10_000 == 0:
+            st = b.state
+            truth.append((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
+
+    bridge.run(duration, speed=speed, should_stop=stop, on_advance=record)
+
+
+# --------------------------------------------------------------------------- autopilot
+def cmd_autopilot(args) -> int:
+    import airframes
+    from autopilot.fcu import Fcu, FcuConfig
+    from common.config import Origin
+    from common.links import open_link
+    from common.mavlink_io import MavEndpoint
+    from common.tlog import TlogWriter
+
+    sc = _load_scenario(args)
+    af = airframes.load(sc.airframe)
+    sysid = args.instance + 1
+    sim_url = args.sim or f"tcp:127.0.0.1:{HIL_PORT + args.instance}"
+    sim_ep = MavEndpoint(open_link(sim_url), sysid=sysid, compid=1)
+    links = []
+    tlog = None
+    if args.gcs not in (None, "none"):
+        if args.out:
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            tlog = TlogWriter(Path(args.out) / "gcs.tlog")
+        links.append(MavEndpoint(open_link(args.gcs), sysid=sysid, compid=1, tlog=tlog))
+    o = sc.origin
+    fcu = Fcu(af, FcuConfig(sysid=sysid, home=Origin(o.lat_deg, o.lon_deg, o.alt_amsl_m)), sim_ep, links)
+    stop = _Stop()
+    try:
+        while not stop():
+            sim_ep.wait(0.05)
+            fcu.spin()
+            fcu.check_sim_alive()
+            if args.duration is not None and fcu.t_us >= args.duration * 1e6:
+                break
+    finally:
+        if tlog:
+            tlog.close()
+    return 0
+
+
+# --------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sfly", description="sfly-hil: hardware-in-the-loop stack for micro helicopters")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="run N vehicles (bridge + autopilot each) in one process")
+    s.add_argument("--vehicles", type=int, help="number of vehicles (sysid 1..N)")
+    s.add_argument("--speed", type=float, help="1 = real time, 0 = as fast as possible (default 1 with a GCS)")
+    s.add_argument("--gcs", default="none", help="GCS link URL, e.g. udpout:127.0.0.1:14550 (default none)")
+    s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    s.add_argument("--scenario", help="scenario TOML file")
+    s.add_argument("--seed", type=int, help="override the scenario's seed")
+    s.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (default 1000)")
+    s.add_argument("--out", help="run folder to write")
+    s.set_defaults(func=cmd_sim)
+
+    b = sub.add_parser("bridge", help="run the simulator half: JSBSim, sensors, HIL link")
+    b.add_argument("--autopilot", help=f"link to the autopilot (default tcpin:0.0.0.0:{HIL_PORT} + instance)")
+    b.add_argument("--instance", type=int, default=0, help="vehicle instance: port offset, sysid = instance + 1")
+    b.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (1000; 250 = PX4's, for serial)")
+    b.add_argument("--scenario", help="scenario TOML file")
+    b.add_argument("--seed", type=int)
+    b.add_argument("--duration", type=float, help="simulated seconds (default: until stopped)")
+    b.add_argument("--speed", type=float, default=0.0, help="pace to the wall clock (1 = real time, 0 = lockstep only)")
+    b.add_argument("--peer-timeout", type=float, default=1.0, help="report a silent autopilot after this many s")
+    b.add_argument("--out", help="folder for hil.tlog and groundtruth.tum")
+    b.set_defaults(func=cmd_bridge)
+
+    a = sub.add_parser("autopilot", help="run the emulated flight controller (LLP + HLP)")
+    a.add_argument("--sim", help=f"link to the simulator (default tcp:127.0.0.1:{HIL_PORT} + instance)")
+    a.add_argument("--gcs", default="udpout:127.0.0.1:14550", help="GCS link URL (default udpout:127.0.0.1:14550)")
+    a.add_argument("--instance", type=int, default=0)
+    a.add_argument("--scenario", help="scenario TOML file (origin, airframe)")
+    a.add_argument("--duration", type=float, help="stop after this much simulated time")
+    a.add_argument("--out", help="folder for gcs.tlog")
+    a.set_defaults(func=cmd_autopilot)
+
+    v = sub.add_parser("vserial", help="create a virtual serial pair and print its two device paths")
+    v.set_defaults(func=lambda args: _vserial())
+    return p
+
+
+def _vserial() -> int:
+    from tools import vserial
+    return vserial.main([])
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.gcs_given = "--gcs" in argv
+    _setup_logging(args.verbose)
+    try:
+        return args.func(args)
+    except SflyError as exc:
+        print(f"sfly {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

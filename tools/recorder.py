@@ -1,0 +1,77 @@
+"""The run folder's recordings: ground truth as TUM, and a Rerun recording of poses,
+setpoints and motor commands. Samples are kept in arrays during the run and written
+once at the end (Rerun's columnar `send_columns`), so recording costs the loop little."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class VehicleRecord:
+    def __init__(self, sysid: int, n_motors: int):
+        self.sysid = sysid
+        self.n_motors = n_motors
+        self.truth: list[tuple] = []          # t, px, py, pz, qw, qx, qy, qz
+        self.motors: list[tuple] = []         # t, u1..un
+        self.setpoints: list[tuple] = []      # t, x, y, z
+
+    def add_truth(self, t_s: float, p_ned_m, q_wxyz) -> None:
+        self.truth.append((t_s, *map(float, p_ned_m), *map(float, q_wxyz)))
+
+    def add_motors(self, t_s: float, u) -> None:
+        self.motors.append((t_s, *u))
+
+    def add_setpoint(self, t_s: float, p_ned_m) -> None:
+        self.setpoints.append((t_s, *p_ned_m))
+
+    def truth_array(self) -> np.ndarray:
+        return np.array(self.truth, dtype=float).reshape(-1, 8)
+
+
+def write_tum(path: Path, traj: np.ndarray) -> None:
+    """TUM format: `timestamp tx ty tz qx qy qz qw` (what evo reads), from rows t, p, q_wxyz."""
+    with open(path, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw  (local NED, metres; body FRD; simulation seconds)\n")
+        for t, x, y, z, qw, qx, qy, qz in traj:
+            f.write(f"{t:.6f} {x:.6f} {y:.6f} {z:.6f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+
+
+def read_tum(path: Path) -> np.ndarray:
+    """Rows t, p_ned, q_wxyz from a TUM file."""
+    data = np.loadtxt(path, comments="#", ndmin=2)
+    return np.column_stack([data[:, 0:4], data[:, 7], data[:, 4:7]])
+
+
+def write_rerun(path: Path, records: list[VehicleRecord], offsets_ned_m: list[tuple]) -> None:
+    import rerun as rr
+
+    rec = rr.RecordingStream("sfly-hil")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.FRD, static=True)      # local NED: x north (forward), y east, z down
+    for r, off in zip(records, offsets_ned_m):
+        name = f"world/vehicle{r.sysid}"
+        truth = r.truth_array()
+        if len(truth):
+            times = rr.TimeColumn("sim_time", duration=truth[:, 0])
+            pos = truth[:, 1:4] + np.asarray(off)
+            quat_xyzw = truth[:, [5, 6, 7, 4]]
+            rec.send_columns(name, indexes=[times],
+                             columns=rr.Transform3D.columns(translation=pos, quaternion=quat_xyzw))
+            rec.log(f"{name}/body", rr.Boxes3D(half_sizes=[[0.25, 0.25, 0.05]]), static=True)
+            rec.log(f"world/path{r.sysid}", rr.LineStrips3D([pos[::10]]), static=True)
+        if r.setpoints:
+            sp = np.array(r.setpoints)
+            rec.send_columns(f"world/setpoint{r.sysid}", indexes=[rr.TimeColumn("sim_time", duration=sp[:, 0])],
+                             columns=rr.Points3D.columns(positions=sp[:, 1:4] + np.asarray(off)))
+        if r.motors:
+            mo = np.array(r.motors)
+            for i in range(r.n_motors):
+                rec.send_columns(f"vehicle{r.sysid}/motors/m{i + 1}",
+                                 indexes=[rr.TimeColumn("sim_time", duration=mo[:, 0])],
+                                 columns=rr.Scalars.columns(scalars=mo[:, 1 + i]))
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,220 @@
+"""`sfly sim`: N vehicles (bridge + FCU each) in one process, exchanging encoded MAVLink.
+
+The scheduler is single-threaded and deterministic: per HIL period every bridge
+sends its sensors, every FCU handles what arrived, every bridge collects its
+controls and advances the physics. What crosses a node boundary is bytes on a
+memory link (contract 4), so the same encoders and parsers run as over TCP or
+serial. Pacing to the wall clock sleeps until an absolute schedule.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import airframes
+from autopilot.fcu import Fcu, FcuConfig
+from bridge.fdm import FlightDynamics
+from bridge.hil import BridgeConfig, BridgeError, HilBridge
+from common import geodesy
+from common.config import Origin, Scenario, write_effective
+from common.errors import SflyError
+from common.links import memory_pair, open_link
+from common.mavlink_io import MavEndpoint
+from common.tlog import TlogWriter
+from groundstation.pilot import ScriptedPilot
+from tools.recorder import VehicleRecord, write_rerun, write_tum
+
+log = logging.getLogger(__name__)
+
+GCS_PORT = 14550            # PX4: every instance's GCS link goes to the same remote port
+TRUTH_RATE_HZ = 100
+MOTOR_LOG_RATE_HZ = 50
+
+
+@dataclass
+class Vehicle:
+    index: int
+    sysid: int
+    home: Origin
+    offset_ned_m: tuple[float, float, float]
+    bridge: HilBridge
+    fcu: Fcu
+    pilot: ScriptedPilot
+    record: VehicleRecord
+    tlogs: list
+
+
+def gcs_url_for(base_url: str | None, index: int) -> str | None:
+    """PX4 numbering: all instances send to the same GCS port; sysid = index + 1."""
+    if base_url in (None, "", "none"):
+        return None
+    return base_url
+
+
+class Simulation:
+    def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
+                 out_dir: Path | None = None, speed: float | None = None):
+        self.scenario = scenario
+        self.out_dir = out_dir
+        self.airframe = airframes.load(scenario.airframe)
+        self.speed = speed if speed is not None else (1.0 if gcs_url not in (None, "", "none") else 0.0)
+        self.gcs_url = gcs_url
+        self._epoch_us = int(time.time() * 1e6)     # tlog stamps: run start + simulation time
+        self.wall_s = 0.0
+        self.t_us = 0
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        self.vehicles = [self._build_vehicle(i) for i in range(scenario.vehicles)]
+
+    def vehicle_folder(self, sysid: int) -> Path:
+        """The run folder itself for one vehicle; `vehicleN/` inside it for several."""
+        assert self.out_dir is not None
+        folder = self.out_dir if self.scenario.vehicles == 1 else self.out_dir / f"vehicle{sysid}"
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder
+
+    def _build_vehicle(self, i: int) -> Vehicle:
+        sc = self.scenario
+        sysid = i + 1
+        offset = (0.0, sc.spacing_m * i, 0.0)
+        o = sc.origin
+        lat, lon, alt = geodesy.ned_to_geodetic(offset, o.lat_deg, o.lon_deg, o.alt_amsl_m)
+        home = Origin(lat, lon, o.alt_amsl_m)
+        fdm = FlightDynamics(self.airframe, lat0_deg=lat, lon0_deg=lon, alt0_amsl_m=o.alt_amsl_m,
+                             dt_s=1.0 / sc.physics_rate_hz)
+        clock = lambda: self._epoch_us + self.t_us
+        tlogs = []
+
+        def tlog(name: str):
+            if self.out_dir is None:
+                return None
+            w = TlogWriter(self.vehicle_folder(sysid) / name)
+            tlogs.append(w)
+            return w
+
+        sim_end, fcu_end = memory_pair(f"hil{sysid}")
+        bridge_ep = MavEndpoint(sim_end, sysid=sysid, compid=51, tlog=tlog("hil.tlog"), clock_us=clock)
+        bridge = HilBridge(self.airframe, fdm, bridge_ep,
+                           BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz,
+                                        sensors=sc.sensors, sysid=sysid),
+                           seed=sc.seed * 1000 + sysid)
+        fcu_sim_ep = MavEndpoint(fcu_end, sysid=sysid, compid=1)
+        links = []
+        url = gcs_url_for(self.gcs_url, i)
+        if url is not None:
+            links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
+        pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
+        links.append(MavEndpoint(fcu_api_end, sysid=sysid, compid=1))
+        fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home), fcu_sim_ep, links)
+        record = VehicleRecord(sysid, len(self.airframe.rotors))
+        pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
+        pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m,
+                              on_message=lambda m, r=record: self._on_pilot_message(r, m))
+        return Vehicle(i, sysid, home, offset, bridge, fcu, pilot, record, tlogs)
+
+    def _on_pilot_message(self, record: VehicleRecord, msg) -> None:
+        if msg.get_type() == "POSITION_TARGET_LOCAL_NED":
+            record.add_setpoint(msg.time_boot_ms * 1e-3, (msg.x, msg.y, msg.z))
+
+    # ------------------------------------------------------------------ run
+    def run(self, duration_s: float | None, should_stop=lambda: False) -> None:
+        sc = self.scenario
+        end_us = None if duration_s is None else int(round(duration_s * 1e6))
+        us_per_exchange = 1_000_000 // sc.hil_rate_hz
+        truth_every = max(1, sc.hil_rate_hz // TRUTH_RATE_HZ)
+        motor_every = max(1, sc.hil_rate_hz // MOTOR_LOG_RATE_HZ)
+        t0 = time.monotonic()
+        n = 0
+        while (end_us is None or self.t_us < end_us) and not should_stop():
+            for v in self.vehicles:
+                v.bridge.send_sensors()
+            for v in self.vehicles:
+                v.fcu.spin()
+            for v in self.vehicles:
+                if not v.bridge.collect():
+                    raise BridgeError(f"vehicle {v.sysid}: autopilot did not answer HIL_SENSOR at "
+                                      f"t = {self.t_us * 1e-6:.3f} s")
+            if n % truth_every == 0:
+                for v in self.vehicles:
+                    st = v.bridge.state
+                    v.record.add_truth(self.t_us * 1e-6, st.p_ned_m, st.q_wxyz)
+            if n % motor_every == 0:
+                for v in self.vehicles:
+                    v.record.add_motors(self.t_us * 1e-6, v.bridge.controls)
+            for v in self.vehicles:
+                v.bridge.advance()
+                v.pilot.spin()
+            n += 1
+            self.t_us += us_per_exchange
+            if self.speed > 0:
+                delay = t0 + self.t_us * 1e-6 / self.speed - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        self.wall_s = time.monotonic() - t0
+
+    # ------------------------------------------------------------------ results
+    def finish(self) -> dict:
+        summary = self.summary()
+        for v in self.vehicles:
+            for w in v.tlogs:
+                w.close()
+        if self.out_dir is not None:
+            for v in self.vehicles:
+                write_tum(self.vehicle_folder(v.sysid) / "groundtruth.tum", v.record.truth_array())
+            try:
+                write_rerun(self.out_dir / "run.rrd", [v.record for v in self.vehicles],
+                            [v.offset_ned_m for v in self.vehicles])
+            except Exception as exc:      # a recording failure must not lose the rest of the run folder
+                log.error("could not write the Rerun recording: %s", exc)
+            write_effective(self.scenario, {
+                "airframe": dataclasses.asdict(self.airframe) | {"folder": str(self.airframe.folder)},
+                "gcs_url": self.gcs_url, "speed": self.speed, "summary": summary,
+            }, self.out_dir / "config.json")
+        return summary
+
+    def summary(self) -> dict:
+        out = {"sim_time_s": self.t_us * 1e-6, "wall_time_s": self.wall_s,
+               "real_time_factor": (self.t_us * 1e-6 / self.wall_s) if self.wall_s > 0 else math.inf,
+               "vehicles": []}
+        for v in self.vehicles:
+            truth = v.record.truth_array()
+            alt = -truth[:, 3] if len(truth) else np.zeros(1)
+            s = {"sysid": v.sysid, "max_altitude_m": float(alt.max()),
+                 "final_altitude_m": float(alt[-1]), "armed_at_end": v.bridge.armed,
+                 "hover": hover_stats(truth, v.record.setpoints),
+                 "commands": [(round(t, 2), c, r) for t, c, r in v.pilot.results],
+                 "hil_link": v.bridge.ep.stats()}
+            out["vehicles"].append(s)
+        return out
+
+
+def hover_stats(truth: np.ndarray, setpoints: list) -> dict | None:
+    """RMS position error while holding a constant setpoint for at least 5 s (after 3 s to settle)."""
+    if not setpoints or not len(truth):
+        return None
+    sp = np.array(setpoints)
+    # longest run of an unchanged setpoint
+    same = np.all(np.abs(np.diff(sp[:, 1:4], axis=0)) < 1e-6, axis=1)
+    best, start, run_start = (0, 0, 0), 0, 0
+    for i, s in enumerate(same):
+        if not s:
+            run_start = i + 1
+        elif i + 1 - run_start > best[0]:
+            best = (i + 1 - run_start, run_start, i + 1)
+    _, a, b = best
+    t0, t1 = sp[a, 0] + 3.0, sp[b, 0]
+    if t1 - t0 < 5.0:
+        return None
+    target = sp[a, 1:4]
+    sel = (truth[:, 0] >= t0) & (truth[:, 0] <= t1)
+    err = truth[sel, 1:4] - target
+    return {"from_s": round(float(t0), 2), "to_s": round(float(t1), 2),
+            "target_ned_m": [round(float(x), 3) for x in target],
+            "rms_horizontal_m": float(np.sqrt(np.mean(np.sum(err[:, :2] ** 2, axis=1)))),
+            "rms_vertical_m": float(np.sqrt(np.mean(err[:, 2] ** 2)))}

@@ -56,7 +56,7 @@ class BridgeConfig:
     hil_rate_hz: int = 1000
     physics_rate_hz: int = 1000
     sensors: SensorSwitches = field(default_factory=SensorSwitches)
-    peer_timeout_s: float = 1.0        # wall time without HIL_ACTUATOR_CONTROLS before reporting
+    peer_timeout_s: float = 0.5        # wall time without HIL_ACTUATOR_CONTROLS before reporting
     resend_after_s: float = 0.2        # re-send the pending HIL_SENSOR (a lossy UDP link may have eaten it)
     sysid: int = 1
     compid: int = 51                   # the simulator's component id, as PX4's Gazebo plugin uses

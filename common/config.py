@@ -50,6 +50,7 @@ class Scenario:
     seed: int = 1
     vehicles: int = 1
     airframe: str = "firefly"
+    jsbsim_model: str = ""           # another JSBSim XML for the airframe's physics ("" = its own)
     hil_rate_hz: int = 1000          # HIL exchange rate; 250 = PX4's
     physics_rate_hz: int = 1000      # JSBSim tick and LLP rate
     duration_s: float | None = 45.0

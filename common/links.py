@@ -152,7 +152,10 @@ def _parse_serial(url: str, rest: str, *, colon_baud: bool) -> LinkSpec:
 
 
 def open_link(url: str) -> Link:
-    """Open the link a URL names. Raises LinkError (never OSError)."""
+    """Open the link a URL names. A bad URL, an unknown host, a busy or
+    unbindable address and a missing or unopenable serial device raise
+    LinkError. A tcp: server that is not up yet is not an error: the link
+    connects when it appears."""
     spec = parse_url(url)
     if spec.kind == "udpin":
         return UdpInLink(spec.host, spec.port, url=url)
@@ -182,7 +185,7 @@ class _LinkBase:
         self._dropped_since_warning += nbytes
         now = time.monotonic()
         if now - self._last_drop_warning >= DROP_WARNING_INTERVAL_S:
-            log.warning("%s: dropping output (%s), %d bytes so far",
+            log.warning("%s: dropping output (%s): %d bytes since the last report",
                         self.url, why, self._dropped_since_warning)
             self._last_drop_warning = now
             self._dropped_since_warning = 0
@@ -335,6 +338,7 @@ class UdpOutLink(_UdpLink):
         family, addr = _resolve(self.url, host, port, socket.SOCK_DGRAM, passive=False)
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)   # udpout:x.x.x.255:P
         _bind(self._sock, self.url, ("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
         self._local_address = self._sock.getsockname()[:2]
         self.peer = addr
@@ -448,7 +452,10 @@ class _StreamLink(_LinkBase):
                 return None
             self._ensure()
             fd = self._active_fd()
-            return fd if fd is not None else self._waitable()[0]
+            if fd is not None:
+                return fd
+            wait_fd, for_write, _ = self._waitable()
+            return None if for_write else wait_fd   # tcpin: the listener is readable on a new client
 
     def wait_readable(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + max(0.0, timeout_s)

@@ -139,6 +139,13 @@ def test_udpin_twice_on_same_port_is_refused():
             open_link(f"udpin:127.0.0.1:{port}")
 
 
+def test_bind_to_an_address_that_is_not_ours():
+    url = "udpin:192.0.2.1:0"                        # TEST-NET-1: never a local address
+    with pytest.raises(LinkError) as info:
+        open_link(url)
+    assert str(info.value).startswith(f"link URL '{url}': cannot bind 192.0.2.1:0 (")
+
+
 def test_open_link_picks_one_class_per_kind():
     with open_link("udpin:127.0.0.1:0") as a:
         assert type(a) is UdpInLink and isinstance(a, Link)
@@ -277,6 +284,21 @@ def test_tcp_client_reconnects_after_server_restart():
             assert read_exactly(server2, 11) == b"second life"
             server2.write(b"ack")
             assert read_exactly(client, 3) == b"ack"
+
+
+def test_fileno_while_not_connected():
+    with open_link("tcpin:127.0.0.1:0") as server:
+        port = server.local_address[1]
+        listener_fd = server.fileno()                 # readable when a client knocks
+        assert isinstance(listener_fd, int)
+        with open_link(f"tcp:127.0.0.1:{port}") as client:
+            assert select.select([listener_fd], [], [], 2.0)[0] == [listener_fd]
+            assert server.connected and server.fileno() != listener_fd
+    dead = open_link(f"tcp:127.0.0.1:{free_tcp_port()}")
+    try:
+        assert dead.fileno() is None
+    finally:
+        dead.close()
 
 
 def test_tcp_fileno_is_selectable():

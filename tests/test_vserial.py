@@ -28,6 +28,15 @@ def read_exactly(port: serial.Serial, nbytes: int, timeout_s: float = 3.0) -> by
     return bytes(got)
 
 
+def wait_until(cond, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 def open_port(path: str) -> serial.Serial:
     return serial.Serial(path, 921600, timeout=0.05)
 
@@ -79,10 +88,10 @@ def test_client_may_close_and_reopen_a_side():
             b.write(b"ack %d" % round_)
             assert read_exactly(a, 5) == b"ack %d" % round_
             a.close()
+            assert wait_until(lambda: not pair.clients_open[0])
             b.write(b"into the void")               # side a has no client: dropped, no crash
-            time.sleep(0.05)
+            assert wait_until(lambda: pair.stats()["dropped_to_a_bytes"] >= 13 * (round_ + 1))
         assert pair._thread.is_alive()
-        assert pair.stats()["dropped_to_a_bytes"] > 0
         b.close()
         a = open_port(path_a)                       # both reopened
         b = open_port(path_b)

@@ -101,7 +101,7 @@ def cmd_bridge(args) -> int:
     from common.tlog import TlogWriter
 
     sc = _load_scenario(args)
-    af = airframes.load(sc.airframe)
+    af = airframes.load(sc.airframe, sc.jsbsim_model)
     url = args.autopilot or f"tcpin:0.0.0.0:{HIL_PORT + args.instance}"
     sysid = args.instance + 1
     cfg = BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz, sensors=sc.sensors,
@@ -140,8 +140,11 @@ def cmd_bridge(args) -> int:
 
 def _run_bridge_recording(bridge, duration, speed, stop, truth: list) -> None:
     """Run the bridge, keeping ground truth at 100 Hz."""
+    from common.clock import Every
+    due = Every(100)
+
     def record(b):
-        if b.t_us % 10_000 == 0:
+        if due.due(b.t_us):
             st = b.state
             truth.append((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
 
@@ -158,7 +161,7 @@ def cmd_autopilot(args) -> int:
     from common.tlog import TlogWriter
 
     sc = _load_scenario(args)
-    af = airframes.load(sc.airframe)
+    af = airframes.load(sc.airframe, sc.jsbsim_model)
     sysid = args.instance + 1
     sim_url = args.sim or f"tcp:127.0.0.1:{HIL_PORT + args.instance}"
     sim_ep = MavEndpoint(open_link(sim_url), sysid=sysid, compid=1)
@@ -210,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int)
     b.add_argument("--duration", type=float, help="simulated seconds (default: until stopped)")
     b.add_argument("--speed", type=float, default=0.0, help="pace to the wall clock (1 = real time, 0 = lockstep only)")
-    b.add_argument("--peer-timeout", type=float, default=1.0, help="report a silent autopilot after this many s")
+    b.add_argument("--peer-timeout", type=float, default=0.5, help="report a silent autopilot after this many s")
     b.add_argument("--out", help="folder for hil.tlog and groundtruth.tum")
     b.set_defaults(func=cmd_bridge)
 

@@ -62,7 +62,7 @@ class Simulation:
                  out_dir: Path | None = None, speed: float | None = None):
         self.scenario = scenario
         self.out_dir = out_dir
-        self.airframe = airframes.load(scenario.airframe)
+        self.airframe = airframes.load(scenario.airframe, scenario.jsbsim_model)
         self.speed = speed if speed is not None else (1.0 if gcs_url not in (None, "", "none") else 0.0)
         self.gcs_url = gcs_url
         self._epoch_us = int(time.time() * 1e6)     # tlog stamps: run start + simulation time

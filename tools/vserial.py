@@ -144,6 +144,12 @@ class VirtualSerialPair:
             raise SflyError("vserial: pair is not started")
         return self._sides[0].path, self._sides[1].path
 
+    @property
+    def clients_open(self) -> tuple[bool, bool]:
+        """Whether each side has a client, as the relay last saw it."""
+        a, b = self._sides or (None, None)
+        return (False, False) if a is None else (a.client_open, b.client_open)
+
     def stats(self) -> dict[str, int]:
         a, b = self._sides or (None, None)
         return {} if a is None else {
@@ -265,8 +271,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"sfly vserial: {exc}", file=sys.stderr)
             return 1
         try:
-            print(pair.paths[0])
-            print(pair.paths[1], flush=True)
+            try:
+                print(pair.paths[0])
+                print(pair.paths[1], flush=True)
+            except OSError:           # stdout closed: nobody can learn the paths
+                return 1
             while not stop.is_set():
                 stop.wait(0.5)
         finally:

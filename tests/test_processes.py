@@ -1,0 +1,195 @@
+"""Bridge and autopilot as separate OS processes over real links, and the command line's errors."""
+import math
+import os
+import queue
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from conftest import ROOT, SFLY
+from tools.recorder import read_tum
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")
+
+
+class Proc:
+    """A child process whose stderr lines are collected by a thread (never a blocking read in the test)."""
+
+    def __init__(self, args, **kw):
+        self.p = subprocess.Popen(SFLY + args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, **kw)
+        self.lines: "queue.Queue[tuple[float, str]]" = queue.Queue()
+        self.stderr: list[str] = []
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self):
+        for line in self.p.stderr:
+            self.stderr.append(line)
+            self.lines.put((time.monotonic(), line))
+
+    def wait_line(self, text: str, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                t, line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            if text in line:
+                return t, line
+        return None
+
+    def stop(self):
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(timeout=5)
+
+
+@pytest.fixture
+def vserial():
+    p = subprocess.Popen(SFLY + ["vserial"], cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
+    try:
+        paths = [p.stdout.readline().strip(), p.stdout.readline().strip()]
+        assert all(os.path.exists(x) for x in paths), paths
+        yield paths
+    finally:
+        p.terminate()
+        p.wait(timeout=10)
+
+
+def fly_with_pymavlink(gcs, hover_until_s: float, timeout_s: float = 120.0) -> dict:
+    """Arm, take off to 2 m, hold until the vehicle's clock reads hover_until_s, land, see it disarm."""
+    deadline = time.monotonic() + timeout_s
+    hb = gcs.wait_heartbeat(timeout=30)
+    assert hb is not None and hb.type == mavutil.mavlink.MAV_TYPE_HEXAROTOR
+    home = gcs.recv_match(type="HOME_POSITION", blocking=True, timeout=30)
+    assert home is not None
+
+    def command(cmd, *params):
+        for _ in range(3):                         # retransmit like a GCS does
+            gcs.mav.command_long_send(1, 1, cmd, 0, *params)
+            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
+            if ack is not None and ack.command == cmd:
+                return ack.result
+        raise AssertionError(f"no COMMAND_ACK for {cmd}")
+
+    assert gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=30) is not None
+    assert command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0) == 0
+    nan = math.nan
+    assert command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, home.altitude / 1000 + 2.0) == 0
+    t_boot_s = 0.0
+    while t_boot_s < hover_until_s and time.monotonic() < deadline:
+        m = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=2)
+        if m is not None:
+            t_boot_s = m.time_boot_ms / 1000
+    assert t_boot_s >= hover_until_s
+    assert command(mavutil.mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan) == 0
+    while time.monotonic() < deadline:
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+        if hb is not None and not hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
+            return {"disarmed_at_wall": time.monotonic()}
+    raise AssertionError("vehicle did not disarm after landing")
+
+
+def test_hover_over_virtual_serial_at_921600_baud_in_two_processes(vserial, udp_port, tmp_path):
+    a, b = vserial
+    bridge = Proc(["bridge", "--autopilot", f"{a},921600", "--hil-rate", "250", "--duration", "48",
+                   "--speed", "3", "--out", str(tmp_path)])
+    autopilot = Proc(["autopilot", "--sim", f"{b},921600", "--gcs", f"udpout:127.0.0.1:{udp_port}"])
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, source_component=190)
+    try:
+        fly_with_pymavlink(gcs, hover_until_s=40.0)
+        assert bridge.p.wait(timeout=120) == 0, "".join(bridge.stderr)
+    finally:
+        gcs.close()
+        bridge.stop()
+        autopilot.stop()
+    truth = read_tum(tmp_path / "groundtruth.tum")
+    assert truth[-1, 3] == pytest.approx(-0.12, abs=0.02)                 # back on its gear
+    # 30 s of hover at 2 m, after the climb has settled
+    t_top = truth[np.argmax(truth[:, 3] < -1.95), 0]
+    sel = (truth[:, 0] > t_top + 3.0) & (truth[:, 0] < t_top + 33.0)
+    assert sel.sum() >= 2900
+    p = truth[sel, 1:4]
+    assert np.sqrt(np.mean((p[:, 2] + 2.0) ** 2)) < 0.05
+    assert np.sqrt(np.mean(np.sum((p[:, :2] - p[0, :2]) ** 2, axis=1))) < 0.05
+    tlog = mavutil.mavlink_connection(str(tmp_path / "hil.tlog"))
+    m = tlog.recv_match(type="HIL_ACTUATOR_CONTROLS")
+    assert m is not None and m.flags & 1                                   # lockstep
+
+
+def test_silent_autopilot_is_reported_within_a_second(tcp_port):
+    bridge = Proc(["bridge", "--autopilot", f"tcpin:127.0.0.1:{tcp_port}", "--hil-rate", "250"])
+    ap = None
+    try:
+        deadline = time.monotonic() + 20
+        while ap is None and time.monotonic() < deadline:
+            try:
+                ap = mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp_port}", source_system=1, source_component=1,
+                                                retries=0)
+            except OSError:
+                time.sleep(0.1)
+        assert ap is not None
+        answered, last_t = 0, 0
+        while answered < 300:
+            m = ap.recv_match(type="HIL_SENSOR", blocking=True, timeout=5)
+            assert m is not None
+            last_t = m.time_usec
+            ap.mav.hil_actuator_controls_send(m.time_usec, [0.0] * 16, 1, 1)
+            answered += 1
+        went_silent = time.monotonic()
+        got = bridge.wait_line("autopilot not answering", timeout_s=5)
+        assert got is not None, "".join(bridge.stderr)
+        assert got[0] - went_silent < 1.0, got[0] - went_silent
+        # while silent the bridge holds the clock and re-sends the pending HIL_SENSOR: no invented commands
+        held = [ap.recv_match(type="HIL_SENSOR", blocking=True, timeout=2) for _ in range(3)]
+        assert all(h is not None for h in held)
+        assert {h.time_usec for h in held[1:]} == {held[-1].time_usec}
+        assert held[-1].time_usec <= last_t + 4000
+        # and it resumes when the autopilot answers again
+        ap.mav.hil_actuator_controls_send(held[-1].time_usec, [0.0] * 16, 1, 1)
+        assert bridge.wait_line("answering again", timeout_s=5) is not None
+        nxt = ap.recv_match(type="HIL_SENSOR", blocking=True, timeout=2)
+        assert nxt.time_usec == held[-1].time_usec + 4000
+        assert bridge.p.poll() is None                                     # still running, not crashed
+    finally:
+        if ap is not None:
+            ap.close()
+        bridge.stop()
+
+
+def test_hil_rate_the_baud_rate_cannot_carry_is_refused(vserial):
+    a, _ = vserial
+    r = subprocess.run(SFLY + ["bridge", "--autopilot", f"{a},115200", "--hil-rate", "1000"], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert "HIL rate 1000 Hz needs" in r.stderr and "115200 baud" in r.stderr
+
+
+@pytest.mark.parametrize("args, scenario, message", [
+    (["sim", "--gcs", "foo:1:2", "--duration", "1"], None, "unknown link URL 'foo:1:2'"),
+    (["bridge", "--autopilot", "/dev/ttyNOPE9,921600"], None, "serial device /dev/ttyNOPE9 not found"),
+    (["autopilot", "--sim", "tcp:127.0.0.1:notaport"], None, "notaport"),
+    (["sim", "--duration", "1"], 'sede = 3\n', "unknown key 'sede'"),
+    (["sim", "--duration", "1"], 'jsbsim_model = "BROKEN"\n', "JSBSim could not load the model"),
+])
+def test_bad_input_is_one_clear_line(tmp_path, args, scenario, message):
+    if scenario is not None:
+        broken = tmp_path / "broken.xml"
+        broken.write_text("<fdm_config name='broken'><metrics>\n")
+        path = tmp_path / "s.toml"
+        path.write_text(scenario.replace("BROKEN", str(broken)))
+        args = args + ["--scenario", str(path)]
+    r = subprocess.run(SFLY + args, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
+    assert message in r.stderr

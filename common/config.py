@@ -53,7 +53,7 @@ class Scenario:
     jsbsim_model: str = ""           # another JSBSim XML for the airframe's physics ("" = its own)
     hil_rate_hz: int = 1000          # HIL exchange rate; 250 = PX4's
     physics_rate_hz: int = 1000      # JSBSim tick and LLP rate
-    duration_s: float | None = 45.0
+    duration_s: float | None = None  # None: run until stopped
     spacing_m: float = 3.0           # vehicles start in a row along east
     origin: Origin = field(default_factory=Origin)
     sensors: SensorSwitches = field(default_factory=SensorSwitches)

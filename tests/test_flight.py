@@ -13,7 +13,8 @@ from common.links import memory_pair
 from tools.recorder import read_tum
 from tools.sim import Simulation, hover_stats
 
-NOISY = Scenario()   # default: noise on, motion capture on, arm 1 s, take off to 2 m at 1.5 s, land at 38 s
+# default: noise on, motion capture on, arm 1 s, take off to 2 m at 1.5 s, land at 38 s
+NOISY = dataclasses.replace(Scenario(), duration_s=45.0)
 
 
 @pytest.fixture(scope="module")

@@ -193,3 +193,39 @@ def test_bad_input_is_one_clear_line(tmp_path, args, scenario, message):
     assert "Traceback" not in r.stderr
     assert r.stderr.count("\n") == 1, r.stderr
     assert message in r.stderr
+
+
+@pytest.mark.parametrize("kind", ["tcp", "udp"])
+def test_lockstep_over_network_links(kind, tcp_port, udp_port, tmp_path):
+    """Our autopilot and bridge as two processes over TCP (PX4's default) and UDP: every exchange answered."""
+    port = tcp_port if kind == "tcp" else udp_port
+    sim_side, fcu_side = ((f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}") if kind == "tcp"
+                          else (f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"))
+    bridge = Proc(["bridge", "--autopilot", sim_side, "--duration", "3", "--out", str(tmp_path)])
+    autopilot = Proc(["autopilot", "--sim", fcu_side, "--gcs", "none"])
+    try:
+        assert bridge.p.wait(timeout=120) == 0, "".join(bridge.stderr)
+    finally:
+        bridge.stop()
+        autopilot.stop()
+    out = bridge.p.stdout.read()
+    assert "3000 exchanges" in out, out
+    log = mavutil.mavlink_connection(str(tmp_path / "hil.tlog"))
+    controls = 0
+    while (m := log.recv_match(type="HIL_ACTUATOR_CONTROLS")) is not None:
+        controls += 1
+        assert m.flags & 1
+    assert controls >= 2990        # booting exchanges before the first answer are paced, not awaited
+
+
+def test_sim_without_duration_runs_until_stopped(tmp_path):
+    sim = Proc(["sim", "--out", str(tmp_path)])
+    try:
+        time.sleep(4.0)
+        sim.p.terminate()
+        assert sim.p.wait(timeout=30) == 0, "".join(sim.stderr)
+    finally:
+        sim.stop()
+    assert "simulated" in sim.p.stdout.read()
+    for name in ("config.json", "hil.tlog", "groundtruth.tum", "run.rrd"):
+        assert (tmp_path / name).stat().st_size > 0, name

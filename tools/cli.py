@@ -58,9 +58,7 @@ def cmd_sim(args) -> int:
     from tools.sim import Simulation
 
     sc = _load_scenario(args)
-    duration = args.duration if args.duration is not None else sc.duration_s
-    if args.duration is None and args.scenario is None and args.gcs not in (None, "none") and args.gcs_given:
-        duration = None            # a GCS is flying the vehicle: run until stopped
+    duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     out = Path(args.out) if args.out else None
     sim = Simulation(sc, gcs_url=args.gcs, out_dir=out, speed=args.speed)
     stop = _Stop()
@@ -117,7 +115,7 @@ def cmd_bridge(args) -> int:
         tlog = TlogWriter(Path(args.out) / "hil.tlog")
     ep = MavEndpoint(link, sysid=sysid, compid=cfg.compid, tlog=tlog)
     bridge = HilBridge(af, fdm, ep, cfg, seed=sc.seed * 1000 + sysid)
-    duration = args.duration if args.duration is not None else None
+    duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     stop = _Stop()
     truth = []
     t0 = time.monotonic()
@@ -173,12 +171,22 @@ def cmd_autopilot(args) -> int:
             tlog = TlogWriter(Path(args.out) / "gcs.tlog")
         links.append(MavEndpoint(open_link(args.gcs), sysid=sysid, compid=1, tlog=tlog))
     o = sc.origin
-    fcu = Fcu(af, FcuConfig(sysid=sysid, home=Origin(o.lat_deg, o.lon_deg, o.alt_amsl_m)), sim_ep, links)
+    home = Origin(o.lat_deg, o.lon_deg, o.alt_amsl_m)
+    fcu = Fcu(af, FcuConfig(sysid=sysid, home=home), sim_ep, links)
+    pilot = None
+    if args.fly_plan:
+        from common.links import memory_pair
+        from groundstation.pilot import ScriptedPilot
+        pilot_end, fcu_end = memory_pair("plan")
+        fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1))
+        pilot = ScriptedPilot(MavEndpoint(pilot_end, sysid=255, compid=190), sysid, sc.plan, home.alt_amsl_m)
     stop = _Stop()
     try:
         while not stop():
             sim_ep.wait(0.05)
             fcu.spin()
+            if pilot is not None:
+                pilot.spin()
             fcu.check_sim_alive()
             if args.duration is not None and fcu.t_us >= args.duration * 1e6:
                 break
@@ -198,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--vehicles", type=int, help="number of vehicles (sysid 1..N)")
     s.add_argument("--speed", type=float, help="1 = real time, 0 = as fast as possible (default 1 with a GCS)")
     s.add_argument("--gcs", default="none", help="GCS link URL, e.g. udpout:127.0.0.1:14550 (default none)")
-    s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, else until stopped)")
     s.add_argument("--scenario", help="scenario TOML file")
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (default 1000)")
@@ -224,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--scenario", help="scenario TOML file (origin, airframe)")
     a.add_argument("--duration", type=float, help="stop after this much simulated time")
     a.add_argument("--out", help="folder for gcs.tlog")
+    a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
     a.set_defaults(func=cmd_autopilot)
 
     v = sub.add_parser("vserial", help="create a virtual serial pair and print its two device paths")
@@ -240,7 +249,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     args = parser.parse_args(argv)
-    args.gcs_given = "--gcs" in argv
     _setup_logging(args.verbose)
     try:
         return args.func(args)

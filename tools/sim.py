@@ -110,7 +110,7 @@ class Simulation:
         if url is not None:
             links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
         pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
-        links.append(MavEndpoint(fcu_api_end, sysid=sysid, compid=1))
+        links.append(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock))
         fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home), fcu_sim_ep, links)
         record = VehicleRecord(sysid, len(self.airframe.rotors))
         pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids

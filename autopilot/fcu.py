@@ -1,11 +1,12 @@
 """The emulated AscTec flight control unit: LLP (1 kHz attitude fusion, attitude and rate
 control, mixer) driven by HIL_SENSOR over the simulator link, and HLP (commander,
-position hold, telemetry, commands) on the vehicle links.
+position hold, micro-services, telemetry) on the vehicle links.
 
 Time comes from HIL_SENSOR.time_usec only: the FCU never reads the wall clock for
 control. Each HIL_SENSOR advances the LLP by as many 1 kHz ticks as its time step
 holds (four at PX4's 250 Hz exchange, one at 1 kHz), and is answered by one
-HIL_ACTUATOR_CONTROLS stamped with the same time, flagged lockstep.
+HIL_ACTUATOR_CONTROLS stamped with the same time, flagged lockstep. Protocol
+timeouts towards ground stations (which live on the wall clock) are the services'.
 """
 from __future__ import annotations
 
@@ -20,14 +21,17 @@ from airframes.spec import Airframe
 from autopilot.attitude import AttitudeController
 from autopilot.attitude_estimator import AttitudeEstimator
 from autopilot.battery import BatteryModel
-from autopilot.commander import Commander, CommandRefused, NavInputs
+from autopilot.commander import Commander, NavInputs
+from autopilot.commands import CommandService
 from autopilot.mixer import Mixer
-from autopilot.modes import FlightMode
-from autopilot.position import PositionController, PositionSetpoint
+from autopilot.modes import ALL_MODES, FlightMode
+from autopilot.offboard import OffboardRejected
+from autopilot.position import PositionController
 from autopilot.position_estimator import PositionEstimator
-from autopilot.telemetry import LinkStreams
+from autopilot.telemetry import DEFAULT_RATES_HZ, LinkStreams, message_id
 from common import geodesy
 from common.config import Origin
+from common.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
 from common.mavlink_io import MavEndpoint
 from common.rotations import quat_to_euler, rotate_f
 
@@ -36,16 +40,24 @@ log = logging.getLogger(__name__)
 # HIL_SENSOR.fields_updated bits (PX4 simulator_mavlink)
 ACCEL_BITS, GYRO_BITS, MAG_BITS = 0x7, 0x38, 0x1C0
 BARO_BITS = 0x200 | 0x800 | 0x1000
-FORCE_ARM_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2: force
 MOCAP_SIGMA_M = 0.002
 MOCAP_MAX_AGE_S = 0.3
+SENSOR_MAX_AGE_S = 1.0
+VERSION = (0, 3, 0)                  # flight_sw_version: major.minor.patch, release
 
-SENSORS_BASE = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-                | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-                | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
-                | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-                | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-                | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL)
+S = mavlink   # sensor bit names are long
+SENSORS_BASE = (S.MAV_SYS_STATUS_SENSOR_3D_GYRO | S.MAV_SYS_STATUS_SENSOR_3D_ACCEL | S.MAV_SYS_STATUS_SENSOR_3D_MAG
+                | S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | S.MAV_SYS_STATUS_AHRS | S.MAV_SYS_STATUS_SENSOR_BATTERY
+                | S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                | S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | S.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+                | S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+                | S.MAV_SYS_STATUS_PREARM_CHECK)
+
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,6 @@ class Fcu:
         self.airframe = airframe
         self.cfg = cfg
         self.sim = sim
-        self.links = list(links)
         self.att_est = AttitudeEstimator()
         self.pos_est = PositionEstimator()
         self.att_ctl = AttitudeController((airframe.ixx_kgm2, airframe.iyy_kgm2, airframe.izz_kgm2))
@@ -73,7 +84,13 @@ class Fcu:
         self.mixer = Mixer(airframe)
         self.commander = Commander()
         self.battery = BatteryModel(airframe.battery)
-        self.streams = [self._streams_for(ep) for ep in self.links]
+        self.missions = None                       # MissionService, when attached
+        self.commands = CommandService(self)
+        self.services: list = [self.commands]
+        self.links: list[MavEndpoint] = []
+        self.streams: list[LinkStreams] = []
+        for ep in links:
+            self.add_link(ep)
         self.t_us = -1                   # time of the last HIL_SENSOR
         self._tick_us = 1_000_000 // cfg.llp_rate_hz
         self._hlp_every_ticks = cfg.llp_rate_hz // cfg.hlp_rate_hz
@@ -82,19 +99,37 @@ class Fcu:
         self._accel = (0.0, 0.0, -9.80665)
         self._mag = None
         self._baro = (0.0, 0.0, 0.0)
+        self._seen_us = {"imu": -10**12, "mag": -10**12, "baro": -10**12, "gps": -10**12, "mocap": -10**12}
+        self._gps_utc_us = 0             # UTC at the last HIL_GPS (for SYSTEM_TIME), 0 = unknown
         self._q_sp = (1.0, 0.0, 0.0, 0.0)
+        self._rate_sp_override = None
         self._thrust_n = 0.0
         self.motor_cmd = [0.0] * len(airframe.rotors)
         self._last_sim_wall = time.monotonic()
         self._sim_silent_reported = False
         self._greeted_sim = False
         self.hil_sensor_count = 0
-        self._home_alt_amsl_m = cfg.home.alt_amsl_m
-        self._mocap_t_us = -10**12
+        self.handler_errors = 0
 
-    def add_link(self, ep: MavEndpoint) -> None:
+    # ------------------------------------------------------------------ wiring
+    def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None) -> None:
         self.links.append(ep)
-        self.streams.append(self._streams_for(ep))
+        self.streams.append(LinkStreams(ep, self._builders(), rates_hz or DEFAULT_RATES_HZ))
+
+    def add_service(self, service) -> None:
+        self.services.append(service)
+
+    def streams_for(self, ep: MavEndpoint) -> LinkStreams:
+        return self.streams[self.links.index(ep)]
+
+    def broadcast(self, build) -> None:
+        """Send a message built per link (`build(mav) -> msg`) on every vehicle link."""
+        for ep in self.links:
+            ep.send(build(ep.mav))
+
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        data = text.encode()[:50]
+        self.broadcast(lambda mav: mav.statustext_encode(severity, data))
 
     # ------------------------------------------------------------------ I/O
     def spin(self) -> int:
@@ -118,7 +153,11 @@ class Fcu:
                 self._sim_silent_reported = False
         for ep in self.links:
             for msg in ep.receive():
-                self._on_vehicle_message(ep, msg)
+                try:
+                    self._on_vehicle_message(ep, msg)
+                except Exception:       # a malformed or unexpected message must not stop the vehicle
+                    self.handler_errors += 1
+                    log.exception("vehicle %d: handling %s failed", self.cfg.sysid, msg.get_type())
         return handled
 
     def check_sim_alive(self) -> bool:
@@ -142,24 +181,27 @@ class Fcu:
     def _on_hil_sensor(self, msg) -> None:
         self.hil_sensor_count += 1
         bits = msg.fields_updated
+        t = msg.time_usec
         if bits & GYRO_BITS:
             self._gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
+            self._seen_us["imu"] = t
         if bits & ACCEL_BITS:
             self._accel = (msg.xacc, msg.yacc, msg.zacc)
         if bits & MAG_BITS == MAG_BITS:
             self._mag = (msg.xmag, msg.ymag, msg.zmag)
             self.att_est.set_magnetometer(self._mag)
+            self._seen_us["mag"] = t
         if bits & BARO_BITS == BARO_BITS:
             self._baro = (msg.abs_pressure, msg.pressure_alt, msg.temperature)
-        if self.t_us < 0:
-            n_ticks = 1
-        else:
-            n_ticks = max(1, (msg.time_usec - self.t_us) // self._tick_us)
-        self.t_us = msg.time_usec
+            self._seen_us["baro"] = t
+        n_ticks = 1 if self.t_us < 0 else max(1, (t - self.t_us) // self._tick_us)
+        self.t_us = t
         dt = self._tick_us * 1e-6
         for _ in range(n_ticks):
             self._llp_tick(dt)
         self._send_controls()
+        for s in self.services:
+            s.service(self.t_us)
         for s in self.streams:
             s.service(self.t_us)
         self._flush_events()
@@ -172,33 +214,51 @@ class Fcu:
         if self._tick % self._hlp_every_ticks == 0:
             self._hlp_step(dt * self._hlp_every_ticks)
         n = len(self.motor_cmd)
-        if not self.commander.armed:
+        c = self.commander
+        if not c.armed:
             self.att_ctl.reset()
             self.motor_cmd = [0.0] * n
             return
-        if self.commander.landed:
+        if c.landed:
             # armed on the ground: motors at idle, no integration
             self.att_ctl.reset()
             self.motor_cmd = [math.sqrt(self.mixer.f_min_n / self.mixer.f_max_n)] * n
             self._thrust_n = self.mixer.f_min_n * n
             return
-        rate_sp = self.att_ctl.attitude_to_rate(est.q, self._q_sp)
+        if self._rate_sp_override is not None:
+            rate_sp = self._rate_sp_override
+        else:
+            rate_sp = self.att_ctl.attitude_to_rate(est.q, self._q_sp)
         mx, my, mz = self.att_ctl.rate_to_torque(rate_sp, est.omega_frd_rps, dt)
         alloc = self.mixer.allocate(mx, my, mz, self._thrust_n)
         self.motor_cmd = alloc.command.tolist()
 
     def _hlp_step(self, dt: float) -> None:
-        nav = self._nav_inputs()
-        self.commander.update(nav, dt)
-        self.battery.update(self._thrust_n if self.commander.armed else 0.0, dt)
-        sp = self.commander.setpoint
-        if self.commander.armed and not self.commander.landed and sp is not None:
-            self._q_sp, self._thrust_n = self.pos_ctl.update(sp, self.pos_est.p_ned_m, self.pos_est.v_ned_mps, dt)
+        nav = self.nav_inputs()
+        c = self.commander
+        c.update(nav, dt)
+        for seq in c.reached:
+            if self.missions is not None:
+                self.missions.item_reached(seq)
+        c.reached.clear()
+        self.battery.update(self._thrust_n if c.armed else 0.0, dt)
+        self._rate_sp_override = None
+        if c.armed and not c.landed and c.attitude_target is not None:
+            at = c.attitude_target
+            self._thrust_n = at.thrust_fraction * self.airframe.thrust_max_total_n
+            if at.q_wxyz is not None:
+                self._q_sp = at.q_wxyz
+            else:
+                self._rate_sp_override = at.rates_frd_rps
+            self.pos_ctl.reset()
+        elif c.armed and not c.landed and c.setpoint is not None:
+            self._q_sp, self._thrust_n = self.pos_ctl.update(c.setpoint, self.pos_est.p_ned_m, self.pos_est.v_ned_mps,
+                                                             dt, nav.yaw_rad)
         else:
             self.pos_ctl.reset()
             self._q_sp = self.att_est.q
 
-    def _nav_inputs(self) -> NavInputs:
+    def nav_inputs(self) -> NavInputs:
         return NavInputs(
             p_ned_m=self.pos_est.p_ned_m,
             v_ned_mps=self.pos_est.v_ned_mps,
@@ -206,7 +266,12 @@ class Fcu:
             thrust_fraction=self._thrust_n / self.airframe.thrust_max_total_n,
             hover_fraction=self.airframe.hover_thrust_fraction,
             estimator_ok=self.estimator_ok,
+            battery_remaining=self.battery.remaining,
+            sensors_ok=self._fresh("imu") and self._fresh("baro") and self._fresh("mag"),
         )
+
+    def _fresh(self, sensor: str, max_age_s: float = SENSOR_MAX_AGE_S) -> bool:
+        return self.t_us - self._seen_us[sensor] <= max_age_s * 1e6
 
     @property
     def estimator_ok(self) -> bool:
@@ -220,6 +285,10 @@ class Fcu:
         mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         self.sim.send(self.sim.mav.hil_actuator_controls_encode(self.t_us, controls, mode, 1))   # flags 1 = lockstep
 
+    def set_cruise_speed(self, speed_mps: float) -> None:
+        import dataclasses
+        self.commander.cfg = dataclasses.replace(self.commander.cfg, cruise_speed_mps=speed_mps)
+
     # ------------------------------------------------------------------ external position
     def _on_odometry(self, msg) -> None:
         if msg.frame_id not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD):
@@ -227,78 +296,107 @@ class Fcu:
         if math.isnan(msg.x):
             return
         self.pos_est.update_position((msg.x, msg.y, msg.z), MOCAP_SIGMA_M)
-        self._mocap_t_us = self.t_us
+        self._seen_us["mocap"] = self.t_us
         if not math.isnan(msg.q[0]):
             self.att_est.set_external(tuple(msg.q))
 
     def _on_gps(self, msg) -> None:
-        if msg.fix_type < 3 or self.t_us - self._mocap_t_us < MOCAP_MAX_AGE_S * 1e6:
+        self._seen_us["gps"] = self.t_us
+        self._gps_utc_us = msg.time_usec
+        if msg.fix_type < 3 or self._fresh("mocap", MOCAP_MAX_AGE_S):
             return   # motion capture, when present, is the better position source
         h = self.cfg.home
         p = geodesy.geodetic_to_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, h.lat_deg, h.lon_deg, h.alt_amsl_m)
         self.pos_est.update_position(tuple(float(v) for v in p), max(0.3, msg.eph * 0.01))   # cm -> m
 
-    # ------------------------------------------------------------------ HLP: commands
+    # ------------------------------------------------------------------ HLP: vehicle messages
     def _on_vehicle_message(self, ep: MavEndpoint, msg) -> None:
+        for service in self.services:
+            if service.handle(ep, msg):
+                return
         kind = msg.get_type()
-        if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            if msg.target_system not in (0, self.cfg.sysid):
-                return
-            if msg.target_component not in (0, self.cfg.compid):
-                return
-            self._on_command(ep, msg, kind == "COMMAND_INT")
+        if kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(msg):
+            self._offboard(lambda: self.commander.offboard.on_position_target(msg, self.nav_inputs(), self.commander.t_s))
+        elif kind == "SET_ATTITUDE_TARGET" and self._for_me(msg):
+            self._offboard(lambda: self.commander.offboard.on_attitude_target(msg, self.commander.t_s))
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:     # a request: answer with our time (ns) and echo theirs
+                ep.send(ep.mav.timesync_encode(max(0, self.t_us) * 1000, msg.ts1))
 
-    def _on_command(self, ep: MavEndpoint, msg, is_int: bool) -> None:
-        cmd = msg.command
-        result = mavlink.MAV_RESULT_ACCEPTED
-        nav = self._nav_inputs()
+    def _for_me(self, msg) -> bool:
+        return msg.target_system in (0, self.cfg.sysid) and msg.target_component in (0, self.cfg.compid)
+
+    def _offboard(self, apply) -> None:
         try:
-            if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-                force = int(round(msg.param2)) == FORCE_ARM_MAGIC
-                if msg.param1 >= 0.5:
-                    self.commander.arm(nav, force=force)
-                else:
-                    self.commander.disarm(force=force)
-            elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
-                alt_amsl = msg.z if is_int else msg.param7        # param7: altitude AMSL, as PX4 reads it
-                height = math.nan if math.isnan(alt_amsl) else alt_amsl - self._home_alt_amsl_m
-                self.commander.takeoff(nav, height)
-            elif cmd == mavlink.MAV_CMD_NAV_LAND:
-                self.commander.land(nav)
-            else:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
-        except CommandRefused as exc:
-            result = mavlink.MAV_RESULT_DENIED
-            self.commander.events.append(str(exc))
+            apply()
+        except OffboardRejected as exc:
+            if self.commander.offboard.rejected in (1, 10, 100, 1000):
+                self.statustext(f"Offboard: {exc}", mavlink.MAV_SEVERITY_WARNING)
             log.info("vehicle %d: %s", self.cfg.sysid, exc)
-        ep.send(ep.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
-        self._flush_events()
 
     def _flush_events(self) -> None:
         events = self.commander.events
-        if not events:
-            return
         for text in events:
-            sev = mavlink.MAV_SEVERITY_WARNING if "denied" in text or "Auto-disarm" in text else mavlink.MAV_SEVERITY_INFO
-            for ep in self.links:
-                ep.send(ep.mav.statustext_encode(sev, text.encode()[:50]))
+            sev = mavlink.MAV_SEVERITY_WARNING if ("denied" in text or "lost" in text or "Auto-disarm" in text) \
+                else mavlink.MAV_SEVERITY_INFO
+            self.statustext(text, sev)
         events.clear()
 
-    # ------------------------------------------------------------------ HLP: telemetry
-    def _streams_for(self, ep: MavEndpoint) -> LinkStreams:
-        return LinkStreams(ep, {
-            "HEARTBEAT": lambda: self._heartbeat(ep),
-            "SYS_STATUS": lambda: self._sys_status(ep),
-            "EXTENDED_SYS_STATE": lambda: ep.mav.extended_sys_state_encode(
+    # ------------------------------------------------------------------ requested messages
+    def send_requested(self, ep: MavEndpoint, msg_id: int, param2: float) -> bool:
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            ep.send(self._autopilot_version(ep))
+        elif msg_id == MAVLINK_MSG_ID_PROTOCOL_VERSION:
+            ep.send(MAVLink_protocol_version_message(200, 100, 200, [0] * 8, [0] * 8))
+        elif msg_id == mavlink.MAVLINK_MSG_ID_AVAILABLE_MODES:
+            index = 0 if math.isnan(param2) else int(param2)
+            if index == 0:
+                for i in range(1, len(ALL_MODES) + 1):
+                    ep.send(self._available_mode(ep, i))
+            elif 1 <= index <= len(ALL_MODES):
+                ep.send(self._available_mode(ep, index))
+            else:
+                return False
+        else:
+            return self.streams_for(ep).send_once(msg_id)
+        return True
+
+    def _autopilot_version(self, ep):
+        major, minor, patch = VERSION
+        sw = (major << 24) | (minor << 16) | (patch << 8) | 255       # FIRMWARE_VERSION_TYPE_OFFICIAL
+        caps = CAPABILITIES
+        return ep.mav.autopilot_version_encode(caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                               0x5F1A0000 + self.cfg.sysid)
+
+    def _available_mode(self, ep, index: int):
+        mode = ALL_MODES[index - 1]
+        return ep.mav.available_modes_encode(len(ALL_MODES), index, mode.standard_mode, mode.custom_mode, 0,
+                                             mode.label.encode())
+
+    # ------------------------------------------------------------------ telemetry builders
+    def _builders(self) -> dict:
+        return {
+            "HEARTBEAT": self._heartbeat,
+            "SYS_STATUS": self._sys_status,
+            "SYSTEM_TIME": lambda ep: ep.mav.system_time_encode(self._gps_utc_us, self.time_boot_ms),
+            "EXTENDED_SYS_STATE": lambda ep: ep.mav.extended_sys_state_encode(
                 mavlink.MAV_VTOL_STATE_UNDEFINED, self._landed_state()),
-            "ATTITUDE": lambda: self._attitude(ep),
-            "LOCAL_POSITION_NED": lambda: self._local_position(ep),
-            "GLOBAL_POSITION_INT": lambda: self._global_position(ep),
-            "HOME_POSITION": lambda: self._home_position(ep),
-            "HIGHRES_IMU": lambda: self._highres_imu(ep),
-            "BATTERY_STATUS": lambda: self._battery_status(ep),
-            "POSITION_TARGET_LOCAL_NED": lambda: self._position_target(ep),
-        })
+            "CURRENT_MODE": lambda ep: ep.mav.current_mode_encode(
+                self.commander.mode.standard_mode, self.commander.mode.custom_mode, self.commander.mode.custom_mode),
+            "AVAILABLE_MODES_MONITOR": lambda ep: ep.mav.available_modes_monitor_encode(1),
+            "ATTITUDE": self._attitude,
+            "ATTITUDE_QUATERNION": self._attitude_quaternion,
+            "ATTITUDE_TARGET": self._attitude_target,
+            "LOCAL_POSITION_NED": self._local_position,
+            "GLOBAL_POSITION_INT": self._global_position,
+            "GPS_GLOBAL_ORIGIN": self._gps_global_origin,
+            "HOME_POSITION": self._home_position,
+            "VFR_HUD": self._vfr_hud,
+            "HIGHRES_IMU": self._highres_imu,
+            "BATTERY_STATUS": self._battery_status,
+            "POSITION_TARGET_LOCAL_NED": self._position_target,
+            "MISSION_CURRENT": lambda ep: self.missions.mission_current_message(ep.mav) if self.missions else None,
+        }
 
     @property
     def time_boot_ms(self) -> int:
@@ -306,8 +404,12 @@ class Fcu:
 
     def _heartbeat(self, ep):
         c = self.commander
-        base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-                | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED)
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if c.mode is not FlightMode.OFFBOARD:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | (mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+                                                             if c.mode.value[0] == 4 else 0)
+        else:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
         if c.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         state = mavlink.MAV_STATE_ACTIVE if c.armed else mavlink.MAV_STATE_STANDBY
@@ -320,15 +422,39 @@ class Fcu:
             return mavlink.MAV_LANDED_STATE_ON_GROUND
         if c.mode is FlightMode.TAKEOFF:
             return mavlink.MAV_LANDED_STATE_TAKEOFF
-        if c.mode is FlightMode.LAND:
+        if c._landing:
             return mavlink.MAV_LANDED_STATE_LANDING
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
+    def sensor_bits(self) -> tuple[int, int, int]:
+        """SYS_STATUS present, enabled, health."""
+        present = SENSORS_BASE
+        if self._fresh("gps", 5.0):
+            present |= S.MAV_SYS_STATUS_SENSOR_GPS
+        if self._fresh("mocap", 5.0):
+            present |= S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        health = present
+        for sensor, bit in (("imu", S.MAV_SYS_STATUS_SENSOR_3D_GYRO | S.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
+                            ("mag", S.MAV_SYS_STATUS_SENSOR_3D_MAG), ("baro", S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE),
+                            ("gps", S.MAV_SYS_STATUS_SENSOR_GPS)):
+            if not self._fresh(sensor):
+                health &= ~bit
+        if not self._fresh("mocap", MOCAP_MAX_AGE_S):
+            health &= ~S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+        if not self.estimator_ok:
+            health &= ~S.MAV_SYS_STATUS_AHRS
+        if self.battery.remaining < self.commander.cfg.arm_battery_min:
+            health &= ~S.MAV_SYS_STATUS_SENSOR_BATTERY
+        nav = self.nav_inputs()
+        if not (nav.sensors_ok and nav.estimator_ok and nav.battery_remaining >= self.commander.cfg.arm_battery_min):
+            health &= ~S.MAV_SYS_STATUS_PREARM_CHECK
+        return present, present, health
+
     def _sys_status(self, ep):
-        health = SENSORS_BASE if self.estimator_ok else SENSORS_BASE & ~mavlink.MAV_SYS_STATUS_AHRS
+        present, enabled, health = self.sensor_bits()
         b = self.battery
         return ep.mav.sys_status_encode(
-            SENSORS_BASE, SENSORS_BASE, health, 250,
+            present, enabled, health, 250,
             int(b.voltage_v * 1000), int(b.current_a * 100), int(round(b.remaining * 100)),   # V -> mV, A -> cA
             0, 0, 0, 0, 0, 0)
 
@@ -336,6 +462,17 @@ class Fcu:
         r, p, y = quat_to_euler(self.att_est.q)
         w = self.att_est.omega_frd_rps
         return ep.mav.attitude_encode(self.time_boot_ms, r, p, y, w[0], w[1], w[2])
+
+    def _attitude_quaternion(self, ep):
+        w = self.att_est.omega_frd_rps
+        return ep.mav.attitude_quaternion_encode(self.time_boot_ms, *self.att_est.q, w[0], w[1], w[2], [0.0] * 4)
+
+    def _attitude_target(self, ep):
+        if not self.commander.armed:
+            return None
+        rates = self._rate_sp_override or self.att_ctl.rate_sp_rps
+        thrust = self._thrust_n / self.airframe.thrust_max_total_n
+        return ep.mav.attitude_target_encode(self.time_boot_ms, 0, list(self._q_sp), rates[0], rates[1], rates[2], thrust)
 
     def _local_position(self, ep):
         if not self.pos_est.valid:
@@ -355,17 +492,30 @@ class Fcu:
             int(round(-p[2] * 1000)), int(round(v[0] * 100)), int(round(v[1] * 100)), int(round(v[2] * 100)),  # m/s -> cm/s
             int(round(hdg * 100)) % 36000)                                                            # deg -> cdeg
 
+    def _gps_global_origin(self, ep):
+        h = self.cfg.home
+        return ep.mav.gps_global_origin_encode(int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)),
+                                               int(round(h.alt_amsl_m * 1000)), max(0, self.t_us))
+
     def _home_position(self, ep):
         h = self.cfg.home
         return ep.mav.home_position_encode(int(round(h.lat_deg * 1e7)), int(round(h.lon_deg * 1e7)),
                                            int(round(h.alt_amsl_m * 1000)), 0.0, 0.0, 0.0,
-                                           [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.t_us)
+                                           [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, max(0, self.t_us))
+
+    def _vfr_hud(self, ep):
+        v = self.pos_est.v_ned_mps
+        p = self.pos_est.p_ned_m
+        speed = math.hypot(v[0], v[1])
+        hdg = int(round(math.degrees(quat_to_euler(self.att_est.q)[2]))) % 360
+        throttle = int(round(100 * self._thrust_n / self.airframe.thrust_max_total_n)) if self.commander.armed else 0
+        return ep.mav.vfr_hud_encode(speed, speed, hdg, throttle, self.cfg.home.alt_amsl_m - p[2], -v[2])
 
     def _highres_imu(self, ep):
         g, a = self._gyro, self._accel
         m = self._mag or (0.0, 0.0, 0.0)
         pa, palt, temp = self._baro
-        return ep.mav.highres_imu_encode(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
+        return ep.mav.highres_imu_encode(max(0, self.t_us), a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
                                          pa, 0.0, palt, temp, 0x1FFF, 0)
 
     def _battery_status(self, ep):
@@ -374,9 +524,12 @@ class Fcu:
         per_cell_mv = int(b.voltage_v * 1000 / b.spec.cells)
         for i in range(b.spec.cells):
             cells[i] = per_cell_mv
+        remaining_s = -1
+        if b.current_a > 1.0:
+            remaining_s = int(b.remaining * b.spec.capacity_mah * 3.6 / b.current_a)   # mAh -> A s
         return ep.mav.battery_status_encode(
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,   # 25.00 degC in cdegC
-            cells, int(b.current_a * 100), int(b.consumed_mah), -1, int(round(b.remaining * 100)))
+            cells, int(b.current_a * 100), int(b.consumed_mah), -1, int(round(b.remaining * 100)), remaining_s)
 
     def _position_target(self, ep):
         sp = self.commander.setpoint

@@ -33,9 +33,13 @@ class PositionControlGains:
 
 @dataclass
 class PositionSetpoint:
+    """A NaN component means "not controlled": a NaN position axis is flown on its
+    velocity, a NaN velocity on its acceleration (PX4's trajectory_setpoint rules)."""
     p_ned_m: tuple[float, float, float]
     v_ff_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
+    a_ff_ned_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rate_rps: float = math.nan
 
 
 class PositionController:
@@ -46,16 +50,27 @@ class PositionController:
         self._i = [0.0, 0.0, 0.0]
         self._prev_v = (0.0, 0.0, 0.0)
         self.v_sp_ned_mps = (0.0, 0.0, 0.0)
+        self.thrust_limit_fraction = gains.thrust_max_fraction   # lowered when the envelope shrinks
 
     def reset(self) -> None:
         self._i = [0.0, 0.0, 0.0]
 
-    def update(self, sp: PositionSetpoint, p, v, dt_s: float):
+    def update(self, sp: PositionSetpoint, p, v, dt_s: float, yaw_now_rad: float = 0.0):
         """Returns (q_sp, thrust_n)."""
         g = self.g
-        vx = g.kp_xy * (sp.p_ned_m[0] - p[0]) + sp.v_ff_ned_mps[0]
-        vy = g.kp_xy * (sp.p_ned_m[1] - p[1]) + sp.v_ff_ned_mps[1]
-        vz = g.kp_z * (sp.p_ned_m[2] - p[2]) + sp.v_ff_ned_mps[2]
+        kp = (g.kp_xy, g.kp_xy, g.kp_z)
+        vel = [0.0, 0.0, 0.0]
+        vel_ctl = [True, True, True]
+        for i in range(3):
+            pi, vi = sp.p_ned_m[i], sp.v_ff_ned_mps[i]
+            vi = 0.0 if math.isnan(vi) and not math.isnan(pi) else vi
+            if not math.isnan(pi):
+                vel[i] = kp[i] * (pi - p[i]) + vi
+            elif not math.isnan(vi):
+                vel[i] = vi
+            else:
+                vel_ctl[i] = False        # acceleration only on this axis
+        vx, vy, vz = vel
         h = math.hypot(vx, vy)
         if h > g.v_max_xy_mps:
             vx, vy = vx * g.v_max_xy_mps / h, vy * g.v_max_xy_mps / h
@@ -65,9 +80,10 @@ class PositionController:
         dvx = (v[0] - self._prev_v[0]) / dt_s
         dvy = (v[1] - self._prev_v[1]) / dt_s
         self._prev_v = tuple(v)
-        ax = g.kp_vel_xy * ex + self._i[0] - g.kd_vel_xy * dvx
-        ay = g.kp_vel_xy * ey + self._i[1] - g.kd_vel_xy * dvy
-        az = g.kp_vel_z * ez + self._i[2]
+        aff = [0.0 if math.isnan(a) else a for a in sp.a_ff_ned_mps2]
+        ax = (g.kp_vel_xy * ex + self._i[0] - g.kd_vel_xy * dvx if vel_ctl[0] else 0.0) + aff[0]
+        ay = (g.kp_vel_xy * ey + self._i[1] - g.kd_vel_xy * dvy if vel_ctl[1] else 0.0) + aff[1]
+        az = (g.kp_vel_z * ez + self._i[2] if vel_ctl[2] else 0.0) + aff[2]
         # desired specific force f = a - g (NED, g = +G down); thrust acts along -z_body
         fx, fy, fz = ax, ay, az - G
         fz = min(fz, -G * 0.1)     # never ask to push down
@@ -78,17 +94,18 @@ class PositionController:
         if saturated_xy:
             fx, fy = fx * max_h / horiz, fy * max_h / horiz
         thrust = self.m * math.sqrt(fx * fx + fy * fy + fz * fz)
-        t_lo, t_hi = g.thrust_min_fraction * self.t_max, g.thrust_max_fraction * self.t_max
+        t_lo, t_hi = g.thrust_min_fraction * self.t_max, self.thrust_limit_fraction * self.t_max
         saturated_z = thrust > t_hi or thrust < t_lo
         thrust = max(t_lo, min(t_hi, thrust))
         # anti-windup: integrate only while not saturated in that direction
         if not saturated_xy:
-            self._i[0] += g.ki_vel_xy * ex * dt_s
-            self._i[1] += g.ki_vel_xy * ey * dt_s
-        if not saturated_z:
+            self._i[0] += g.ki_vel_xy * ex * dt_s if vel_ctl[0] else 0.0
+            self._i[1] += g.ki_vel_xy * ey * dt_s if vel_ctl[1] else 0.0
+        if not saturated_z and vel_ctl[2]:
             self._i[2] += g.ki_vel_z * ez * dt_s
         self._i[2] = max(-0.5 * G, min(0.5 * G, self._i[2]))
-        return self._attitude_from_thrust(fx, fy, fz, sp.yaw_rad), thrust
+        yaw = sp.yaw_rad if not math.isnan(sp.yaw_rad) else yaw_now_rad
+        return self._attitude_from_thrust(fx, fy, fz, yaw), thrust
 
     @staticmethod
     def _attitude_from_thrust(fx: float, fy: float, fz: float, yaw: float):

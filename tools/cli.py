@@ -176,9 +176,10 @@ def cmd_autopilot(args) -> int:
     pilot = None
     if args.fly_plan:
         from common.links import memory_pair
+        from autopilot.telemetry import ONBOARD_RATES_HZ
         from groundstation.pilot import ScriptedPilot
         pilot_end, fcu_end = memory_pair("plan")
-        fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1))
+        fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1), ONBOARD_RATES_HZ)
         pilot = ScriptedPilot(MavEndpoint(pilot_end, sysid=255, compid=190), sysid, sc.plan, home.alt_amsl_m)
     stop = _Stop()
     try:

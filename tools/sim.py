@@ -19,6 +19,7 @@ import numpy as np
 
 import airframes
 from autopilot.fcu import Fcu, FcuConfig
+from autopilot.telemetry import ONBOARD_RATES_HZ
 from bridge.fdm import FlightDynamics
 from bridge.hil import BridgeConfig, BridgeError, HilBridge
 from common import geodesy
@@ -110,8 +111,9 @@ class Simulation:
         if url is not None:
             links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
         pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
-        links.append(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock))
         fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home), fcu_sim_ep, links)
+        fcu.add_link(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock),
+                     ONBOARD_RATES_HZ)
         record = VehicleRecord(sysid, len(self.airframe.rotors))
         pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
         pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m,

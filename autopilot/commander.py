@@ -150,7 +150,7 @@ class Commander:
         """A mode change from DO_SET_MODE / DO_SET_STANDARD_MODE / a mode command."""
         if mode is self.mode and mode not in (FlightMode.MISSION,):
             return
-        if mode is FlightMode.OFFBOARD and not self.offboard.alive(self.t_s, self.cfg.offboard_loss_s):
+        if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.t_s):
             raise CommandRefused("Switching to Offboard denied: no setpoint stream (need > 2 Hz)")
         if mode is FlightMode.TAKEOFF:
             self.takeoff(nav, math.nan)

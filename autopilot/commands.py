@@ -129,8 +129,17 @@ class CommandService:
             self.fcu.commander.disarm(force=force)
 
     def _takeoff(self, ep, msg, is_int):
-        alt_amsl = _f(msg.z if is_int else msg.param7)           # altitude AMSL, as PX4 reads it
-        height = math.nan if math.isnan(alt_amsl) else alt_amsl - self.fcu.cfg.home.alt_amsl_m
+        # param7 is the altitude AMSL, as PX4 reads it; NaN = MIS_TAKEOFF_ALT. MAVSDK talking to an
+        # autopilot that is not PX4 sends ArduPilot's relative height instead: a value below the home
+        # altitude cannot be an AMSL take-off target, so it is read as a height above home.
+        alt = _f(msg.z if is_int else msg.param7)
+        home_alt = self.fcu.cfg.home.alt_amsl_m
+        if math.isnan(alt):
+            height = math.nan
+        elif alt >= home_alt or alt <= 0.0:
+            height = alt - home_alt
+        else:
+            height = alt
         self.fcu.commander.takeoff(self.fcu.nav_inputs(), height)
 
     def _land(self, ep, msg, is_int):

@@ -46,14 +46,14 @@ class OffboardInput:
         self._attitude: "AttitudeTarget | None" = None
         self.rejected = 0
 
+    def streaming(self, t_s: float) -> bool:
+        """A stream faster than MIN_STREAM_HZ is arriving: the last setpoint is younger than its period
+        (PX4 lets offboard be entered only then; MAVSDK sends one setpoint, then starts)."""
+        return bool(self._arrivals) and t_s - self._arrivals[-1] <= 1.0 / MIN_STREAM_HZ
+
     def alive(self, t_s: float, loss_s: float) -> bool:
-        """A stream is alive when the last setpoint is fresh and they come faster than 2 Hz."""
-        a = self._arrivals
-        if not a or t_s - a[-1] > loss_s:
-            return False
-        if len(a) < 3:
-            return False
-        return (a[-1] - a[0]) / (len(a) - 1) <= 1.0 / MIN_STREAM_HZ
+        """Setpoints still arriving within COM_OF_LOSS_T."""
+        return bool(self._arrivals) and t_s - self._arrivals[-1] <= loss_s
 
     def position_setpoint(self, nav: "NavInputs") -> PositionSetpoint | None:
         return self._position

@@ -27,7 +27,7 @@ class CommanderConfig:
     land_detect_time_s: float = 0.5
     takeoff_alt_max_m: float = 100.0
     offboard_loss_s: float = 1.0             # PX4 COM_OF_LOSS_T
-    offboard_loss_action: int = 0            # COM_OBL_ACT: 0 hold, 1 land, 2 return
+    offboard_loss_action: int = 1            # PX4 COM_OBL_ACT: 0 land, 1 hold, 2 return
     arm_battery_min: float = 0.1             # COM_ARM_BAT_MIN: charge fraction
     rtl_return_alt_m: float = 10.0           # PX4 RTL_RETURN_ALT
     acceptance_radius_m: float = 1.0         # PX4 NAV_ACC_RAD
@@ -74,6 +74,7 @@ class Commander:
         self.reached: list[int] = []         # mission items reached, for MISSION_ITEM_REACHED
         self.offboard = OffboardInput()
         self.runner = None
+        self.mission_finished = False
         self._takeoff_target_d_m = 0.0
         self._land_candidate_s = 0.0
         self._landed_for_s = 0.0
@@ -198,6 +199,7 @@ class Commander:
                 self._landing = False
         elif mode is FlightMode.MISSION and self.mission_runner_factory is not None:
             self.runner = self.mission_runner_factory(first_seq, nav)
+            self.mission_finished = False
             self._landing = False
         elif mode is FlightMode.RTL and self.rtl_runner_factory is not None:
             self.runner = self.rtl_runner_factory(nav)
@@ -220,7 +222,7 @@ class Commander:
             return
         cfg = self.cfg
         if self.mode is FlightMode.OFFBOARD and not self.offboard.alive(self.t_s, cfg.offboard_loss_s):
-            action = {1: FlightMode.LAND, 2: FlightMode.RTL}.get(cfg.offboard_loss_action, FlightMode.HOLD)
+            action = {0: FlightMode.LAND, 2: FlightMode.RTL}.get(cfg.offboard_loss_action, FlightMode.HOLD)
             self.events.append(f"Offboard setpoints lost for {cfg.offboard_loss_s:.1f} s: {action.label}")
             self.mode = FlightMode.HOLD
             if action is FlightMode.LAND:
@@ -238,12 +240,19 @@ class Commander:
             self._runner_step(nav, dt_s)
         if self._landing and not self.landed:
             self._landing_step(nav, dt_s)
+            if self.landed and self.runner is not None:
+                # tell the runner it is down: the land item is reached and the mission done
+                out = self.runner.update(nav, True, dt_s)
+                self.reached.extend(out.reached)
+                if out.action == "done":
+                    self.mission_finished = self.mode is FlightMode.MISSION
+                    self.runner = None
         if self.landed:
             self._landed_for_s += dt_s
             if self._landing or self.mode is FlightMode.LAND:
-                if self._landed_for_s >= cfg.disarm_after_land_s:
+                if 0 < cfg.disarm_after_land_s <= self._landed_for_s:      # <= 0 disables, as in PX4
                     self.disarm()
-            elif self.mode is not FlightMode.OFFBOARD and self._landed_for_s >= cfg.disarm_preflight_s \
+            elif self.mode is not FlightMode.OFFBOARD and 0 < cfg.disarm_preflight_s <= self._landed_for_s \
                     and self.runner is None:
                 self.events.append("Auto-disarm: no takeoff")
                 self.disarm()
@@ -278,7 +287,10 @@ class Commander:
                 self.setpoint = PositionSetpoint((sp.p_ned_m[0], sp.p_ned_m[1], nav.p_ned_m[2]),
                                                  (0.0, 0.0, self.cfg.land_speed_mps), sp.yaw_rad)
         elif out.action == "done":
+            if getattr(out, "error", None):
+                self.events.append(f"Mission stopped: {out.error}")
             self.events.append("Mission finished, holding")
+            self.mission_finished = self.mode is FlightMode.MISSION
             self.runner = None
             self.mode = FlightMode.HOLD
             self._enter(FlightMode.HOLD, nav)

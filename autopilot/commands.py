@@ -194,8 +194,7 @@ class CommandService:
         self.fcu.commander.start_mission(self.fcu.nav_inputs(), first)
 
     def _set_mission_current(self, ep, msg, is_int):
-        if self.fcu.missions is None or not self.fcu.missions.set_current(int(_f(msg.param1, -1))):
-            raise CommandRefused("Set mission current denied: no such item")
+        return self.fcu.missions.command_result(msg)
 
     def _reposition(self, ep, msg, is_int):
         h = self.fcu.cfg.home

@@ -14,6 +14,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from pymavlink.dialects.v20 import development as mavlink
 
@@ -25,22 +26,30 @@ from autopilot.commander import Commander, NavInputs
 from autopilot.commands import CommandService
 from autopilot.mixer import Mixer
 from autopilot.modes import ALL_MODES, FlightMode
+from autopilot.mission import MISSION, MissionService, MissionStore
+from autopilot.mission_runner import MissionRunner
 from autopilot.offboard import OffboardRejected
+from autopilot.param_service import ParamService
+from autopilot.params import (DEFINITIONS, PARAM_GROUP, STREAM_RATE_MESSAGES, ParamStore,
+                              attitude_estimator_gains_from_params, attitude_gains_from_params,
+                              commander_config_from_params, position_gains_from_params, stream_rates_from_params,
+                              with_defaults)
 from autopilot.position import PositionController
 from autopilot.position_estimator import PositionEstimator
+from autopilot.signing_service import SigningService
 from autopilot.telemetry import DEFAULT_RATES_HZ, LinkStreams, message_id
 from common import geodesy
 from common.config import Origin
 from common.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
 from common.mavlink_io import MavEndpoint
 from common.rotations import quat_to_euler, rotate_f
+from common.signing import KeyStore
 
 log = logging.getLogger(__name__)
 
 # HIL_SENSOR.fields_updated bits (PX4 simulator_mavlink)
 ACCEL_BITS, GYRO_BITS, MAG_BITS = 0x7, 0x38, 0x1C0
 BARO_BITS = 0x200 | 0x800 | 0x1000
-MOCAP_SIGMA_M = 0.002
 MOCAP_MAX_AGE_S = 0.3
 SENSOR_MAX_AGE_S = 1.0
 VERSION = (0, 3, 0)                  # flight_sw_version: major.minor.patch, release
@@ -68,6 +77,7 @@ class FcuConfig:
     hlp_rate_hz: int = 250           # position control and commander
     home: Origin = field(default_factory=Origin)   # geodetic point of local NED (0, 0, 0)
     sim_timeout_s: float = 1.0       # report a silent simulator after this much wall time
+    state_dir: Path | None = None    # this vehicle's persistent state (parameters, signing key); None = none kept
 
 
 class Fcu:
@@ -77,20 +87,32 @@ class Fcu:
         self.airframe = airframe
         self.cfg = cfg
         self.sim = sim
-        self.att_est = AttitudeEstimator()
-        self.pos_est = PositionEstimator()
-        self.att_ctl = AttitudeController((airframe.ixx_kgm2, airframe.iyy_kgm2, airframe.izz_kgm2))
-        self.pos_ctl = PositionController(airframe.mass_kg, airframe.thrust_max_total_n)
+        params_path = None if cfg.state_dir is None else Path(cfg.state_dir) / "params.json"
+        self.params = p = ParamStore(with_defaults(DEFINITIONS, MAV_SYS_ID=cfg.sysid), params_path)
+        self.att_est = AttitudeEstimator(attitude_estimator_gains_from_params(p))
+        self.pos_est = PositionEstimator(p.get("EKF2_ACC_NOISE"), p.get("EKF2_ACC_B_NOISE"))
+        self.att_ctl = AttitudeController((airframe.ixx_kgm2, airframe.iyy_kgm2, airframe.izz_kgm2),
+                                          attitude_gains_from_params(p))
+        self.pos_ctl = PositionController(airframe.mass_kg, airframe.thrust_max_total_n, position_gains_from_params(p))
         self.mixer = Mixer(airframe)
-        self.commander = Commander()
+        self.commander = Commander(commander_config_from_params(p), mission_runner_factory=self._mission_runner,
+                                   rtl_runner_factory=self._rtl_runner)
         self.battery = BatteryModel(airframe.battery)
-        self.missions = None                       # MissionService, when attached
+        self.mission_store = MissionStore(on_change=self._on_mission_change, on_current=self._on_mission_current)
+        self.missions = MissionService(self.mission_store, cfg.sysid, cfg.compid, broadcast=self.broadcast)
         self.commands = CommandService(self)
-        self.services: list = [self.commands]
+        self.services: list = [self.commands, ParamService(p, cfg.sysid, cfg.compid, broadcast=self.broadcast),
+                               self.missions]
+        self.signing = None
+        if cfg.state_dir is not None:       # keys live beside the parameters: <root>/vehicle<N>/signing.key
+            self.signing = SigningService(KeyStore(Path(cfg.state_dir).parent), sysid=cfg.sysid, compid=cfg.compid)
+            self.services.insert(0, self.signing)
         self.links: list[MavEndpoint] = []
         self.streams: list[LinkStreams] = []
+        self._gcs_streams: list[LinkStreams] = []
         for ep in links:
             self.add_link(ep)
+        p.on_change(self._on_param)
         self.t_us = -1                   # time of the last HIL_SENSOR
         self._tick_us = 1_000_000 // cfg.llp_rate_hz
         self._hlp_every_ticks = cfg.llp_rate_hz // cfg.hlp_rate_hz
@@ -112,9 +134,36 @@ class Fcu:
         self.handler_errors = 0
 
     # ------------------------------------------------------------------ wiring
-    def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None) -> None:
+    def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None, *, internal: bool = False) -> None:
+        """A vehicle link; without `rates_hz` it is a GCS link, streaming at the SR_* parameters' rates.
+        External links sign and verify with the vehicle's key when it has one; an `internal` link
+        (in-process, a secure channel by construction) does not."""
         self.links.append(ep)
-        self.streams.append(LinkStreams(ep, self._builders(), rates_hz or DEFAULT_RATES_HZ))
+        if self.signing is not None and not internal:
+            self.signing.attach(ep, link_id=len(self.links) - 1)
+        streams = LinkStreams(ep, self._builders(), rates_hz or DEFAULT_RATES_HZ | stream_rates_from_params(self.params))
+        self.streams.append(streams)
+        if rates_hz is None:
+            self._gcs_streams.append(streams)
+
+    def _on_param(self, name: str, value) -> None:
+        """A parameter changed: rebuild the settings of the part it belongs to."""
+        import dataclasses
+        group = PARAM_GROUP.get(name)
+        p = self.params
+        if group == "attitude":
+            self.att_ctl.g = attitude_gains_from_params(p)
+        elif group == "attitude_estimator":
+            self.att_est.g = attitude_estimator_gains_from_params(p)
+        elif group == "position":
+            self.pos_ctl.g = position_gains_from_params(p)
+            self.pos_ctl.thrust_limit_fraction = self.pos_ctl.g.thrust_max_fraction
+        elif group == "commander":
+            self.commander.cfg = commander_config_from_params(p, self.commander.cfg)
+        elif group == "stream_rate":
+            for s in self._gcs_streams:
+                s.set_default_rate(STREAM_RATE_MESSAGES[name], float(value))
+        log.info("vehicle %d: %s = %s", self.cfg.sysid, name, value)
 
     def add_service(self, service) -> None:
         self.services.append(service)
@@ -158,6 +207,8 @@ class Fcu:
                 except Exception:       # a malformed or unexpected message must not stop the vehicle
                     self.handler_errors += 1
                     log.exception("vehicle %d: handling %s failed", self.cfg.sysid, msg.get_type())
+        for service in self.services:   # also while the simulator is absent: a GCS may still list parameters
+            service.service(self.t_us)
         return handled
 
     def check_sim_alive(self) -> bool:
@@ -200,8 +251,6 @@ class Fcu:
         for _ in range(n_ticks):
             self._llp_tick(dt)
         self._send_controls()
-        for s in self.services:
-            s.service(self.t_us)
         for s in self.streams:
             s.service(self.t_us)
         self._flush_events()
@@ -238,9 +287,12 @@ class Fcu:
         c = self.commander
         c.update(nav, dt)
         for seq in c.reached:
-            if self.missions is not None:
-                self.missions.item_reached(seq)
+            self.missions.item_reached(seq)
         c.reached.clear()
+        in_mission = c.mode is FlightMode.MISSION
+        if in_mission and c.runner is not None:
+            self.missions.current_changed(c.runner.current)
+        self.missions.set_execution(in_mission and c.armed, c.mission_finished if in_mission else None)
         self.battery.update(self._thrust_n if c.armed else 0.0, dt)
         self._rate_sp_override = None
         if c.armed and not c.landed and c.attitude_target is not None:
@@ -289,13 +341,48 @@ class Fcu:
         import dataclasses
         self.commander.cfg = dataclasses.replace(self.commander.cfg, cruise_speed_mps=speed_mps)
 
+    # ------------------------------------------------------------------ missions
+    def _runner_kwargs(self) -> dict:
+        cfg = self.commander.cfg
+        return dict(acceptance_radius_m=cfg.acceptance_radius_m, takeoff_alt_m=cfg.takeoff_alt_default_m,
+                    cruise_speed_mps=cfg.cruise_speed_mps, rtl_alt_m=cfg.rtl_return_alt_m,
+                    land_speed_mps=cfg.land_speed_mps)
+
+    def _mission_runner(self, first_seq, nav):
+        """The commander's mission factory: None when there is no mission to fly."""
+        store = self.mission_store
+        if store.count(MISSION) == 0:
+            return None
+        runner = MissionRunner(list(store.items(MISSION)), self.cfg.home, **self._runner_kwargs())
+        runner.start(store.current if first_seq is None else first_seq, nav)
+        return runner
+
+    def _rtl_runner(self, nav):
+        return MissionRunner.rtl(self.cfg.home, nav, **self._runner_kwargs())
+
+    def _on_mission_current(self, seq: int) -> None:
+        c = self.commander
+        if c.mode is FlightMode.MISSION and c.runner is not None and c.armed:
+            c.runner.start(seq, self.nav_inputs())
+
+    def _on_mission_change(self, mission_type: int) -> None:
+        c = self.commander
+        if mission_type not in (MISSION, mavlink.MAV_MISSION_TYPE_ALL) or c.mode is not FlightMode.MISSION:
+            return
+        if not c.armed:
+            return
+        nav = self.nav_inputs()
+        c.runner = self._mission_runner(None, nav)
+        if c.runner is None:
+            c.set_mode(FlightMode.HOLD, nav)
+
     # ------------------------------------------------------------------ external position
     def _on_odometry(self, msg) -> None:
         if msg.frame_id not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD):
             return
         if math.isnan(msg.x):
             return
-        self.pos_est.update_position((msg.x, msg.y, msg.z), MOCAP_SIGMA_M)
+        self.pos_est.update_position((msg.x, msg.y, msg.z), self.params.get("EKF2_EVP_NOISE"))
         self._seen_us["mocap"] = self.t_us
         if not math.isnan(msg.q[0]):
             self.att_est.set_external(tuple(msg.q))

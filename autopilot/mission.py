@@ -16,7 +16,8 @@ ArduPilot = libraries/GCS_MAVLink/MissionItemProtocol.cpp):
   MAV_MISSION_OPERATION_CANCELLED to the partner (ArduPilot does this on its upload
   timeout) and STATUSTEXT "Operation timeout" (PX4), back to idle, the stored plan
   untouched. An item out of sequence is dropped and the expected one re-requested
-  (spec); an item whose seq is outside the announced range is MAV_MISSION_INVALID_SEQUENCE.
+  (spec), within the same retry budget; an item whose seq is outside the announced range,
+  or a sixth wrong one in a row, is MAV_MISSION_INVALID_SEQUENCE.
   The new list replaces the old one only when complete and valid (spec: "fully uploaded
   and accepted before the old mission is replaced"); any error leaves it as it was.
   A peer that answers with legacy MISSION_ITEM is then asked with MISSION_REQUEST; a
@@ -24,7 +25,9 @@ ArduPilot = libraries/GCS_MAVLink/MissionItemProtocol.cpp):
   If the final MISSION_ACK was lost and the partner repeats the last item, the ACK is
   repeated (PX4).
 * Download: MISSION_COUNT carries the opaque id; items are answered in any order while
-  the seq is in range (ArduPilot; PX4 insists on seq or seq-1). MISSION_REQUEST_INT is
+  the seq is in range, also to a request outside a download (ArduPilot; PX4 insists on
+  seq or seq-1 and ignores strays); a seq out of range is MAV_MISSION_INVALID_SEQUENCE.
+  An empty plan is answered with MISSION_COUNT 0 and no transfer. MISSION_REQUEST_INT is
   answered with MISSION_ITEM_INT and the deprecated MISSION_REQUEST with MISSION_ITEM, as
   PX4 does (the current spec text says MISSION_ITEM_INT to both; `int_reply_to_legacy=True`
   gives that). The vehicle does not retransmit during a download (the GCS drives it); it
@@ -37,17 +40,20 @@ ArduPilot = libraries/GCS_MAVLink/MissionItemProtocol.cpp):
   (MAV_MISSION_UNSUPPORTED), as in ArduPilot.
 * Opaque ids: a CRC32 per plan type over (frame, command, autocontinue, param1..4, x, y, z)
   of every item in seq order, the algorithm of MAVLink FTP (NuttX crc32part, no
-  pre/post inversion): the development dialect's MISSION_CHECKSUM definition, which is
-  also what PX4 computes for MISSION_ACK/MISSION_COUNT.opaque_id and MISSION_CURRENT's
-  mission_id/fence_id/rally_points_id. 0 means empty. Identical re-uploads keep the id.
-  pymavlink 2.4.50's dialects do not define those extension fields (they come from
-  ArduPilot's copy of the XML), so MISSION_ACK, MISSION_COUNT and MISSION_CURRENT are sent
+  pre/post inversion): the development dialect's MISSION_CHECKSUM definition. PX4 hashes
+  the same fields with the same CRC for MISSION_ACK/MISSION_COUNT.opaque_id and
+  MISSION_CURRENT's mission_id/fence_id/rally_points_id (a GCS only compares ids for
+  equality, so bit-identity with PX4 does not matter). 0 means empty. An identical re-upload keeps the id
+  and, as in PX4, counts as no change (the current item stays, on_change is not called).
+  pymavlink 2.4.50's bundled XML does not define those extension fields (nor does its
+  generated code), so MISSION_ACK, MISSION_COUNT and MISSION_CURRENT are sent
   by the subclasses below, which append them on the wire exactly as common.xml (mavlink
   PR #2012) places them; `opaque_id_of()` / `mission_ids_of()` read them back.
 * Frames: global items are stored with the _INT frame variant (GLOBAL_INT,
   GLOBAL_RELATIVE_ALT_INT) whichever variant arrived, and sent with the variant that fits
-  the message (PX4 does the same): x, y are always degrees * 1e7 for global frames,
-  metres * 1e4 for MAV_FRAME_LOCAL_NED, the raw integer for MAV_FRAME_MISSION. Terrain
+  the message (PX4 does the same). In MISSION_ITEM_INT (and MissionItem) x, y are
+  degrees * 1e7 for every global frame, metres * 1e4 for MAV_FRAME_LOCAL_NED, the raw
+  integer for MAV_FRAME_MISSION; MISSION_ITEM carries them unscaled as floats. Terrain
   frames and everything else: MAV_MISSION_UNSUPPORTED_FRAME.
 
 Timeouts run on `clock_s` (wall clock by default, the peer is a GCS); see services.py.
@@ -764,6 +770,10 @@ class MissionService:
             self._abort(tr, mavlink.MAV_MISSION_INVALID_SEQUENCE)
             return
         if msg.seq != tr.expected:            # duplicate or out of order: drop, re-request (spec)
+            if tr.retries >= self.max_retries:    # a peer that never sends the right one
+                self._abort(tr, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+                return
+            tr.retries += 1                       # counts against the same budget as silence
             self._request(tr)
             return
         item = MissionItem.from_message(msg)

@@ -180,6 +180,13 @@ class MissionRunner:
         self._yaw_target = 0.0
         self._skipped_noted: set[int] = set()
 
+    @classmethod
+    def rtl(cls, home: Origin, nav: NavInputs, **kwargs) -> "MissionRunner":
+        """A started one-item runner for RTL mode: climb to rtl_alt_m, fly home, land."""
+        runner = cls([MissionItem(0, mavlink.MAV_FRAME_MISSION, RTL)], home, **kwargs)
+        runner.start(0, nav)
+        return runner
+
     # ------------------------------------------------------------------ control
     def start(self, seq: int, nav: NavInputs) -> None:
         """(Re)start at item seq from where the vehicle is (mode switch, MISSION_SET_CURRENT)."""
@@ -208,6 +215,8 @@ class MissionRunner:
         if self.done:
             return self._done_output(landed, reached)
         action = self._step(nav, landed, dt_s, reached)
+        if self._phase is None and self.current >= len(self.items):
+            self._finish()                          # the last item is done: say so at once
         if self.done:
             return self._done_output(landed, reached)
         self._slew_yaw(dt_s)

@@ -105,12 +105,13 @@ class _Stream:
 class ParamService:
     """VehicleService for the parameter protocol of one vehicle (one sysid/compid).
 
-    broadcast(build) sends build(ep) on every vehicle link; without it the service
+    broadcast(build) sends build(mav) on every vehicle link, `mav` being that link's
+    pymavlink MAVLink object (Fcu.broadcast has that signature); without it the service
     broadcasts to the links it has seen messages on (every message reaches handle())."""
 
     def __init__(self, store: ParamStore, sysid: int, compid: int,
                  clock_s: Callable[[], float] = time.monotonic, *,
-                 broadcast: Callable[[Callable[["MavEndpoint"], object]], None] | None = None,
+                 broadcast: Callable[[Callable[[mavlink.MAVLink], object]], None] | None = None,
                  rate_hz: float = DEFAULT_RATE_HZ, burst: int = DEFAULT_BURST):
         if rate_hz <= 0 or burst < 1:
             raise ParamError(f"parameter stream rate {rate_hz} /s and burst {burst} must be positive")
@@ -151,7 +152,7 @@ class ParamService:
             st.tokens = min(float(self.burst), st.tokens + max(0.0, now - st.last_s) * st.rate_hz)
             st.last_s = now
             while st.tokens >= 1.0 and st.next_index < n_params:
-                st.ep.send(self._value_msg(st.ep, st.next_index))
+                st.ep.send(self._value_msg(st.ep.mav, st.next_index))
                 st.next_index += 1
                 st.tokens -= 1.0
             if st.next_index >= n_params:
@@ -177,13 +178,13 @@ class ParamService:
         store = self.store
         if msg.param_index >= 0:
             if msg.param_index < len(store):
-                ep.send(self._value_msg(ep, msg.param_index))
+                ep.send(self._value_msg(ep.mav, msg.param_index))
             else:
                 self._error(ep, msg, "", msg.param_index, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
             return
         name = msg.param_id
         if name in store:
-            ep.send(self._value_msg(ep, store.index_of(name)))
+            ep.send(self._value_msg(ep.mav, store.index_of(name)))
         else:
             self._error(ep, msg, name, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
 
@@ -210,25 +211,25 @@ class ParamService:
             log.info("vehicle %d: %s = %s (from %d/%d)", self.sysid, name, store.get(name),
                      msg.get_srcSystem(), msg.get_srcComponent())
         index = store.index_of(d.name)
-        self._send_everywhere(ep, lambda e: self._value_msg(e, index))
+        self._send_everywhere(ep, lambda mav: self._value_msg(mav, index))
 
     # ------------------------------------------------------------------ messages
-    def _value_msg(self, ep: "MavEndpoint", index: int):
+    def _value_msg(self, mav: mavlink.MAVLink, index: int):
         d = self.store.by_index(index)
         raw = encode_param_value(self.store.get(d.name), d.type)
-        return ep.mav.param_value_encode(d.name.encode("ascii"), raw, d.type, len(self.store), index)
+        return mav.param_value_encode(d.name.encode("ascii"), raw, d.type, len(self.store), index)
 
     def _error(self, ep: "MavEndpoint", req, name: str, index: int, code: int) -> None:
         ep.send(ep.mav.param_error_encode(req.get_srcSystem(), req.get_srcComponent(),
                                           name.encode("ascii", "replace")[:16], index, code))
 
-    def _send_everywhere(self, origin: "MavEndpoint", build: Callable[["MavEndpoint"], object]) -> None:
+    def _send_everywhere(self, origin: "MavEndpoint", build: Callable[[mavlink.MAVLink], object]) -> None:
         if self.broadcast is not None:
             self.broadcast(build)
             return
         self._links.setdefault(id(origin), origin)
         for ep in self._links.values():
-            ep.send(build(ep))
+            ep.send(build(ep.mav))
 
 
 def _requested(msg) -> str:

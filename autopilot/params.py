@@ -60,9 +60,8 @@ INT32_SAFE_MAX = 0x7f800000                 # +inf pattern: survives
 
 DEG = math.pi / 180.0
 
-# COM_OBL_ACT values (offboard loss action), as autopilot/commander.py reads them.
-# NB: PX4's COM_OBL_ACT numbers them differently (0 land, 1 hold, 2 return).
-OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RTL = 0, 1, 2
+# COM_OBL_ACT values (offboard loss action), numbered as PX4 numbers them.
+OBL_ACT_LAND, OBL_ACT_HOLD, OBL_ACT_RTL = 0, 1, 2
 # COM_LOW_BAT_ACT values, PX4's numbering (1 is PX4's old "Return at critical level").
 LOW_BAT_ACT_WARN, LOW_BAT_ACT_RTL, LOW_BAT_ACT_LAND, LOW_BAT_ACT_RTL_THEN_LAND = 0, 1, 2, 3
 
@@ -194,6 +193,7 @@ def _stream_param_names(messages: Iterable[str]) -> dict[str, str]:
 
 
 STREAM_RATE_PARAMS: dict[str, str] = _stream_param_names(DEFAULT_RATES_HZ)
+STREAM_RATE_MESSAGES: dict[str, str] = {p: m for m, p in STREAM_RATE_PARAMS.items()}   # parameter -> message
 
 _RATE_NOTE = "the rate loop gives an angular acceleration (times the inertia: torque), not PX4's normalised torque"
 
@@ -251,7 +251,7 @@ DEFINITIONS: tuple[ParamDef, ...] = (
     _real("COM_OF_LOSS_T", _cmd("offboard_loss_s", 1.0), 0.0, 60.0, "s",
           "Offboard setpoints lost for this long trigger COM_OBL_ACT"),
     _int("COM_OBL_ACT", _cmd("offboard_loss_action", OBL_ACT_HOLD), 0, 2, "",
-         "Offboard loss action: 0 hold, 1 land, 2 return (NB: PX4 numbers 0 land, 1 hold)"),
+         "Offboard loss action: 0 land, 1 hold, 2 return (PX4 numbering)"),
     _real("RTL_RETURN_ALT", _cmd("rtl_return_alt_m", 10.0), 0.0, 150.0, "m", "Return: climb to this height above home"),
     _real("RTL_DESCEND_ALT", _cmd("rtl_descend_alt_m", 5.0), 0.0, 100.0, "m",
           "Return: descend to this height above home before landing"),

@@ -20,6 +20,8 @@ forwarded. This emulated FCU cannot tell a secure link from an insecure one, so:
   * an all-zero key with initial_timestamp 0 disables signing (spec), under the
     same rule, so only a holder of the current key can turn it off; an all-zero
     key with another timestamp is refused (it is no secret);
+  * a key is used only once it is stored (a storage error refuses the message),
+    and a key file that cannot be read counts as a key (fail closed);
   * SETUP_SIGNING is consumed here (handle() returns True for every one, whatever
     its target) and never forwarded: this FCU routes nothing.
 
@@ -42,6 +44,7 @@ from typing import TYPE_CHECKING, Callable
 
 from pymavlink.dialects.v20 import development as mavlink
 
+from common.errors import SflyError
 from common.signing import DEFAULT_ACCEPT_UNSIGNED, KEY_LEN, KeyStore, SigningConfig, check_sysid, fingerprint
 
 if TYPE_CHECKING:
@@ -104,7 +107,7 @@ class SigningService:
             return True                             # not for us; consumed, never forwarded
         key = bytes(msg.secret_key)
         ts = int(msg.initial_timestamp)
-        has_key = ep.signing is not None or self.store.load(self.sysid) is not None
+        has_key = ep.signing is not None or self._stored_key_or_unreadable()
         if has_key and not msg.get_signed():
             return self._refuse(ep, "SETUP_SIGNING refused: not signed", "not signed with the current key")
         if len(key) != KEY_LEN:
@@ -114,13 +117,19 @@ class SigningService:
                 return self._refuse(ep, "SETUP_SIGNING refused: zero key", "all-zero key, non-zero timestamp")
             if not has_key:
                 return True                         # already off: nothing to do (as PX4)
+            try:
+                self.store.clear(self.sysid)
+            except SflyError as exc:
+                return self._refuse(ep, "SETUP_SIGNING refused: storage error", str(exc))
             ep.enable_signing(None)
-            self.store.clear(self.sysid)
             self.disabled += 1
             log.warning("vehicle %d: signing disabled by SETUP_SIGNING on %s", self.sysid, ep.link.url)
             self._reply(ep, mavlink.MAV_SEVERITY_NOTICE, "Signing: disabled")
             return True
-        self.store.save(self.sysid, key)
+        try:
+            self.store.save(self.sysid, key)          # first: a key that is not kept is not used (as PX4)
+        except SflyError as exc:
+            return self._refuse(ep, "SETUP_SIGNING refused: storage error", str(exc))
         ep.enable_signing(self._config(key, self.link_id_for(ep)), initial_timestamp=ts,
                           unix_time_s=self.unix_time_s)
         self.keys_set += 1
@@ -133,6 +142,13 @@ class SigningService:
         """Nothing periodic: the local timestamp follows the wall clock by itself."""
 
     # ------------------------------------------------------------------ helpers
+    def _stored_key_or_unreadable(self) -> bool:
+        try:
+            return self.store.load(self.sysid) is not None
+        except SflyError as exc:                    # fail closed: an unreadable key may exist
+            log.warning("vehicle %d: %s", self.sysid, exc)
+            return True
+
     def _refuse(self, ep: "MavEndpoint", text: str, why: str) -> bool:
         self.refused += 1
         log.warning("vehicle %d: SETUP_SIGNING on %s refused: %s", self.sysid, ep.link.url, why)

@@ -8,6 +8,22 @@ following good frame as the truncated one's tail and loses it. Here a frame
 that fails its CRC (or cannot be decoded) gives up only its first byte and the
 scan restarts right after that byte, so the next good frame is always found.
 
+MAVLink 2 signing (common/signing.py) is off until enable_signing(cfg): then
+outgoing frames are signed by pymavlink (its MAVLink.signing is our
+SigningState), and incoming frames that pass their CRC are verified here before
+they are returned. Unsigned frames of types outside cfg.accept_unsigned and
+replayed / too old ones are dropped and counted; they are real frames, skipped
+whole. A frame whose signature does not verify is counted and dropped (unless
+its type is accepted unsigned); the CRC does not cover the signature, so a frame
+cut short inside its signature block passes its CRC with the next frame's first
+bytes as its signature: unless a frame follows right after it, the scan resumes
+at the first magic byte inside its signature block.
+A verified message has get_signed() True and get_link_id() set. A SETUP_SIGNING
+ends a receive() batch, so the frames behind it are verified with the key it may
+set. Without signing, signed frames are delivered unverified, as pymavlink and
+the C library do without a key. The tlog never gets signature blocks or
+SETUP_SIGNING keys (signing.frame_for_log).
+
 Counters:
     rx_messages       good messages returned by receive()
     rx_bad_crc        candidate frames rejected: bad CRC, unknown message id
@@ -15,6 +31,9 @@ Counters:
     rx_garbage_bytes  bytes skipped while looking for a magic byte, not
                       counting the bytes of frames already counted as bad
     tx_messages       messages handed to the link
+  and, once signing has been enabled (kept when it is disabled again):
+    rx_signed, rx_unsigned_accepted, rx_unsigned_dropped, rx_bad_signature,
+    rx_old_timestamp  (see signing.SigningCounters)
 """
 from __future__ import annotations
 
@@ -28,6 +47,8 @@ from pymavlink.dialects.v20 import development as mavlink
 
 from common.errors import SflyError
 from common.links import Link
+from common.signing import (BAD_SIGNATURE, DELIVER, VERIFIED, SigningConfig, SigningCounters, SigningState,
+                            frame_for_log)
 from common.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -35,10 +56,12 @@ log = logging.getLogger(__name__)
 MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2   # 0xFD
 MAGIC_V1 = mavlink.PROTOCOL_MARKER_V1   # 0xFE
 _MAGIC = re.compile(b"[\xfd\xfe]")
+_MAGICS = (MAGIC_V2, MAGIC_V1)
 _SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # 10-byte header + CRC
 _V1_OVERHEAD = mavlink.HEADER_LEN_V1 + 2     # 6-byte header + CRC
+_SETUP_SIGNING = mavlink.MAVLINK_MSG_ID_SETUP_SIGNING
 
 _fastcrc_checked = False
 
@@ -92,6 +115,12 @@ class MavEndpoint:
         self.clock_us = clock_us or _wall_clock_us
         self.mav = mavlink.MAVLink(_LinkWriter(self), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        # decoding never verifies signatures itself (that is SigningState.check's job),
+        # so it uses a MAVLink object whose .signing stays pymavlink's keyless default
+        self._decoder = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._signing: SigningState | None = None
+        self._signing_counters: SigningCounters | None = None
+        self._rx_pending = False     # rxbuf holds unparsed frames (a batch ended at a SETUP_SIGNING)
         self._rxbuf = bytearray()
         self._bad_until = 0          # rxbuf index up to which skipped bytes belong to a bad frame
         self._tx_lock = threading.Lock()
@@ -108,6 +137,31 @@ class MavEndpoint:
     def compid(self) -> int:
         return self.mav.srcComponent
 
+    # ------------------------------------------------------------------ signing
+    @property
+    def signing(self) -> SigningState | None:
+        """The link's signing state (config, local timestamp, streams, counters), or None."""
+        return self._signing
+
+    def enable_signing(self, cfg: SigningConfig | None, *, initial_timestamp: int = 0,
+                       unix_time_s: Callable[[], float] = time.time) -> None:
+        """Sign outgoing and verify incoming frames with cfg; None turns signing off.
+        A new key starts new streams; the local timestamp never goes back
+        (max of the previous one, initial_timestamp and the wall clock)."""
+        with self._tx_lock:
+            old = self._signing
+            if cfg is None:
+                self._signing = None
+                self.mav.signing = mavlink.MAVLinkSigning()
+                return
+            if self._signing_counters is None:
+                self._signing_counters = SigningCounters()
+            start = max(int(initial_timestamp), old.timestamp if old is not None else 0)
+            state = SigningState(cfg, initial_timestamp=start, unix_time_s=unix_time_s,
+                                 counters=self._signing_counters)
+            self._signing = state
+            self.mav.signing = state
+
     # ------------------------------------------------------------------ send
     def send(self, msg: mavlink.MAVLink_message) -> None:
         """Pack msg (sequence number, sysid, compid, CRC) and write it to the link."""
@@ -118,15 +172,16 @@ class MavEndpoint:
         self.link.write(packet)
         self.tx_messages += 1
         if self.tlog is not None:
-            self.tlog.write(self.clock_us(), packet)
+            self.tlog.write(self.clock_us(), frame_for_log(packet))
 
     # ------------------------------------------------------------------ receive
     def receive(self) -> list[mavlink.MAVLink_message]:
         """Everything that has arrived, decoded; [] if nothing. Never blocks."""
         data = self.link.read()
-        if not data:
+        if data:
+            self._rxbuf += data
+        elif not self._rx_pending:
             return []
-        self._rxbuf += data
         msgs = self._parse()
         if msgs:
             t_us = self.clock_us()
@@ -135,12 +190,14 @@ class MavEndpoint:
                 m._timestamp = t_s
             if self.tlog is not None:
                 for m in msgs:
-                    self.tlog.write(t_us, m.get_msgbuf())
+                    self.tlog.write(t_us, frame_for_log(m.get_msgbuf()))
             self.rx_messages += len(msgs)
         return msgs
 
     def wait(self, timeout_s: float) -> bool:
         """Block until the link has data (True) or timeout_s passes (False)."""
+        if self._rx_pending:
+            return True
         return self.link.wait_readable(timeout_s)
 
     def _parse(self) -> list[mavlink.MAVLink_message]:
@@ -151,8 +208,10 @@ class MavEndpoint:
         garbage = 0
         bad = 0
         out = []
-        decode = self.mav.decode
+        decode = self._decoder.decode
+        signing = self._signing
         search = _MAGIC.search
+        self._rx_pending = False
         while pos < n:
             found = search(buf, pos)
             start = found.start() if found is not None else n
@@ -194,8 +253,27 @@ class MavEndpoint:
                 bad_until = max(bad_until, start + size)
                 pos = start + 1                            # resync right after the magic byte
                 continue
-            out.append(msg)
             pos = start + size
+            msgid = msg._header.msgId
+            if signing is not None:
+                verdict = signing.check(frame, msgid)
+                if verdict & BAD_SIGNATURE and not (pos < n and buf[pos] in _MAGICS):
+                    # not followed by a frame: maybe cut short inside its signature block, which
+                    # the CRC does not cover, so the next frame may begin in that block
+                    inside = search(buf, pos - _SIGNATURE_LEN, pos)
+                    if inside is not None:
+                        bad_until = max(bad_until, pos)
+                        pos = inside.start()
+                if not verdict & DELIVER:                  # counted by its reason in the SigningCounters
+                    log.debug("%s: dropped %s: unsigned, badly signed or old", self.link.url, msg.get_type())
+                    continue
+                if verdict & VERIFIED:
+                    msg._signed = True
+                    msg._link_id = frame[-13]
+            out.append(msg)
+            if msgid == _SETUP_SIGNING and pos < n:        # parse the rest after it has been handled
+                self._rx_pending = True
+                break
         if pos:
             del buf[:pos]
         self._bad_until = max(0, bad_until - pos)
@@ -214,6 +292,7 @@ class MavEndpoint:
             "rx_bytes": self.link.rx_bytes,
             "tx_bytes": self.link.tx_bytes,
             "tx_dropped_bytes": self.link.tx_dropped_bytes,
+            **(self._signing_counters.as_dict() if self._signing_counters is not None else {}),
         }
 
     def close(self) -> None:

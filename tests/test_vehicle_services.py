@@ -271,3 +271,81 @@ def test_offboard_attitude_and_rate_targets():
     stream_att(1.0, 0b1000_0000, [1, 0, 0, 0], (0.0, 0.0, 0.5), hover)
     yaw1 = quat_to_euler(g.sim.vehicles[0].bridge.state.q_wxyz)[2]
     assert (yaw1 - yaw0) % (2 * math.pi) == pytest.approx(0.5, abs=0.15)
+
+
+def upload_mission(g: Gcs, items: list[tuple]) -> int:
+    """The GCS side of the mission upload protocol; items are (frame, command, p1..p4, x, y, z)."""
+    g.ep.send(g.mav.mission_count_encode(1, 1, len(items), mavlink.MAV_MISSION_TYPE_MISSION))
+    for _ in range(200):
+        g.step(0.01)
+        for m in g.take("MISSION_REQUEST_INT") + g.take("MISSION_REQUEST"):
+            frame, cmd, p1, p2, p3, p4, x, y, z = items[m.seq]
+            g.ep.send(g.mav.mission_item_int_encode(1, 1, m.seq, frame, cmd, 0, 1, p1, p2, p3, p4, x, y, z,
+                                                    mavlink.MAV_MISSION_TYPE_MISSION))
+        acks = g.take("MISSION_ACK")
+        if acks:
+            return acks[-1].type
+    raise AssertionError("no MISSION_ACK")
+
+
+def test_mission_flown_by_the_hlp_with_reached_and_current_reports():
+    from common import geodesy
+    g = Gcs()
+    g.step(1.0)
+    home = g.sim.vehicles[0].home
+    rel = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+    def wp(n, e, alt, hold=0.0, radius=0.0, cmd=mavlink.MAV_CMD_NAV_WAYPOINT):
+        lat, lon, _ = geodesy.ned_to_geodetic((n, e, 0.0), home.lat_deg, home.lon_deg, home.alt_amsl_m)
+        return (rel, cmd, hold, radius, 0.0, NAN, int(round(lat * 1e7)), int(round(lon * 1e7)), alt)
+
+    items = [(rel, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, 4.0),
+             wp(6.0, 0.0, 4.0, hold=2.0, radius=0.5),
+             wp(6.0, 6.0, 5.0),
+             wp(0.0, 6.0, 5.0, cmd=mavlink.MAV_CMD_NAV_LOITER_TIME),
+             (rel, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0, 0, 0, 0, 0, 0)]
+    items[3] = (rel, mavlink.MAV_CMD_NAV_LOITER_TIME, 3.0, 0, 0, NAN, items[3][6], items[3][7], 5.0)
+    assert upload_mission(g, items) == mavlink.MAV_MISSION_ACCEPTED
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    assert g.command(mavlink.MAV_CMD_MISSION_START, 0, 0) == 0
+    reached, currents, track = [], set(), []
+    for _ in range(120):
+        g.step(0.5)
+        reached += [m.seq for m in g.take("MISSION_ITEM_REACHED")]
+        currents |= {m.seq for m in g.take("MISSION_CURRENT")}
+        track.append(g.p_true.copy())
+        if not g.fcu.commander.armed:
+            break
+    assert reached == [0, 1, 2, 3, 4], reached
+    assert currents >= {1, 2, 3, 4}
+    assert not g.fcu.commander.armed                                  # RTL landed and disarmed
+    p = g.p_true
+    assert math.hypot(p[0], p[1]) < 0.5 and p[2] == pytest.approx(-0.12, abs=0.03)
+    import numpy as np
+    track = np.array(track)
+    for n, e in ((6.0, 0.0), (6.0, 6.0), (0.0, 6.0)):                # every waypoint visited
+        assert np.min(np.hypot(track[:, 0] - n, track[:, 1] - e)) < 0.6
+    assert -track[:, 2].max() < 0.2 and -track[:, 2].min() > 9.5      # RTL climbed to RTL_RETURN_ALT (10 m)
+
+
+def test_return_to_launch_mode_and_reposition():
+    g = Gcs()
+    g.takeoff(3.0)
+    home = g.sim.vehicles[0].home
+    from common import geodesy
+    lat, lon, _ = geodesy.ned_to_geodetic((8.0, -4.0, 0.0), home.lat_deg, home.lon_deg, home.alt_amsl_m)
+    assert g.command(mavlink.MAV_CMD_DO_REPOSITION, -1, 0, 0, NAN, lat, lon, home.alt_amsl_m + 3.0) == 0
+    g.step(10.0)
+    assert g.p_true[0] == pytest.approx(8.0, abs=0.3) and g.p_true[1] == pytest.approx(-4.0, abs=0.3)
+    assert g.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH) == 0
+    assert g.heartbeat().custom_mode == FlightMode.RTL.custom_mode
+    for _ in range(60):
+        g.step(1.0)
+        if not g.fcu.commander.armed:
+            break
+    assert not g.fcu.commander.armed
+    assert math.hypot(g.p_true[0], g.p_true[1]) < 0.5
+    # on the ground, RTL and LOITER are refused with a reason
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    assert g.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mavlink.MAV_RESULT_DENIED
+    assert any("Return denied" in t for t in g.texts())

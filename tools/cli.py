@@ -14,6 +14,15 @@ from common.errors import SflyError
 log = logging.getLogger("sfly")
 
 HIL_PORT = 4560            # PX4: the simulator listens on TCP 4560 + instance
+DEFAULT_STATE_ROOT = Path.home() / ".local" / "share" / "sfly-hil"
+
+
+def _state_root(args) -> Path | None:
+    """Where vehicles keep parameters and keys: <root>/vehicle<N>/; `none` keeps nothing."""
+    value = getattr(args, "state_root", None)
+    if value in (None, ""):
+        return DEFAULT_STATE_ROOT
+    return None if value == "none" else Path(value)
 
 
 class _Stop:
@@ -60,7 +69,7 @@ def cmd_sim(args) -> int:
     sc = _load_scenario(args)
     duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     out = Path(args.out) if args.out else None
-    sim = Simulation(sc, gcs_url=args.gcs, out_dir=out, speed=args.speed)
+    sim = Simulation(sc, gcs_url=args.gcs, out_dir=out, speed=args.speed, state_root=_state_root(args))
     stop = _Stop()
     try:
         sim.run(duration, should_stop=stop)
@@ -172,14 +181,16 @@ def cmd_autopilot(args) -> int:
         links.append(MavEndpoint(open_link(args.gcs), sysid=sysid, compid=1, tlog=tlog))
     o = sc.origin
     home = Origin(o.lat_deg, o.lon_deg, o.alt_amsl_m)
-    fcu = Fcu(af, FcuConfig(sysid=sysid, home=home), sim_ep, links)
+    root = _state_root(args)
+    fcu = Fcu(af, FcuConfig(sysid=sysid, home=home, state_dir=None if root is None else root / f"vehicle{sysid}"),
+              sim_ep, links)
     pilot = None
     if args.fly_plan:
         from common.links import memory_pair
         from autopilot.telemetry import ONBOARD_RATES_HZ
         from groundstation.pilot import ScriptedPilot
         pilot_end, fcu_end = memory_pair("plan")
-        fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1), ONBOARD_RATES_HZ)
+        fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
         pilot = ScriptedPilot(MavEndpoint(pilot_end, sysid=255, compid=190), sysid, sc.plan, home.alt_amsl_m)
     stop = _Stop()
     try:
@@ -212,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="override the scenario's seed")
     s.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (default 1000)")
     s.add_argument("--out", help="run folder to write")
+    s.add_argument("--state-root", help=f"vehicles' parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bridge", help="run the simulator half: JSBSim, sensors, HIL link")
@@ -234,7 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--duration", type=float, help="stop after this much simulated time")
     a.add_argument("--out", help="folder for gcs.tlog")
     a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
+    a.add_argument("--state-root", help=f"parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
     a.set_defaults(func=cmd_autopilot)
+
+    from tools import params_cli
+    params_cli.register(sub)
+    sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 
     v = sub.add_parser("vserial", help="create a virtual serial pair and print its two device paths")
     v.set_defaults(func=lambda args: _vserial())
@@ -248,6 +265,9 @@ def _vserial() -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["keys"]:
+        from tools import keys
+        return keys.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)

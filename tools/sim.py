@@ -60,12 +60,13 @@ def gcs_url_for(base_url: str | None, index: int) -> str | None:
 
 class Simulation:
     def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
-                 out_dir: Path | None = None, speed: float | None = None):
+                 out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None):
         self.scenario = scenario
         self.out_dir = out_dir
         self.airframe = airframes.load(scenario.airframe, scenario.jsbsim_model)
         self.speed = speed if speed is not None else (1.0 if gcs_url not in (None, "", "none") else 0.0)
         self.gcs_url = gcs_url
+        self.state_root = state_root                 # vehicles' parameters and keys; None = nothing kept
         self._epoch_us = int(time.time() * 1e6)     # tlog stamps: run start + simulation time
         self.wall_s = 0.0
         self.t_us = 0
@@ -111,9 +112,10 @@ class Simulation:
         if url is not None:
             links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
         pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
-        fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home), fcu_sim_ep, links)
+        state_dir = None if self.state_root is None else Path(self.state_root) / f"vehicle{sysid}"
+        fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home, state_dir=state_dir), fcu_sim_ep, links)
         fcu.add_link(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock),
-                     ONBOARD_RATES_HZ)
+                     ONBOARD_RATES_HZ, internal=True)
         record = VehicleRecord(sysid, len(self.airframe.rotors))
         pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
         pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m,
@@ -177,6 +179,7 @@ class Simulation:
             write_effective(self.scenario, {
                 "airframe": dataclasses.asdict(self.airframe) | {"folder": str(self.airframe.folder)},
                 "gcs_url": self.gcs_url, "speed": self.speed, "summary": summary,
+                "parameters": {f"vehicle{v.sysid}": v.fcu.params.as_dict() for v in self.vehicles},
             }, self.out_dir / "config.json")
         return summary
 

@@ -120,3 +120,51 @@ def test_two_vehicles_share_one_gcs_port(udp_port):
         wait_for(lambda: m.system_count() >= 2, 10, "two systems")
         ids = sorted(s.get_system_id() for s in m.get_systems())
         assert ids == [1, 2]
+
+
+def test_mavsdk_params_and_mission(udp_port):
+    from mavsdk.plugins.mission import Mission, MissionItem, MissionPlan
+    from mavsdk.plugins.param import Param, ParamError
+
+    from common import geodesy
+    with flying_sim(udp_port) as sim, mavsdk_on(udp_port) as m:
+        system = m.first_autopilot(10.0)
+        tel, act, par, mis = Telemetry(system), Action(system), Param(system), Mission(system)
+        wait_for(lambda: tel.health().is_armable, 10, "is_armable")
+        # parameters: float and int, types as declared, out-of-range refused
+        assert par.get_param_float("MPC_XY_VEL_MAX") == pytest.approx(5.0)
+        par.set_param_float("MPC_XY_CRUISE", 2.0)
+        assert par.get_param_float("MPC_XY_CRUISE") == pytest.approx(2.0)
+        assert par.get_param_int("SYS_FAILURE_EN") == 0
+        par.set_param_int("COM_OBL_ACT", 2)
+        assert sim.vehicles[0].fcu.params.get("COM_OBL_ACT") == 2
+        with pytest.raises(ParamError):
+            par.set_param_float("MPC_XY_VEL_MAX", 500.0)
+        assert sim.vehicles[0].fcu.params.get("MPC_XY_VEL_MAX") == pytest.approx(5.0)
+        names = {p.name for p in par.get_all_params().float_params} | {p.name for p in par.get_all_params().int_params}
+        assert {"MC_ROLL_P", "MPC_XY_P", "COM_OF_LOSS_T", "SYS_FAILURE_EN", "SR_ATTITUDE"} <= names
+        # a mission: two waypoints at 4 m, then return to launch
+        home = sim.vehicles[0].home
+
+        def item(n, e):
+            lat, lon, _ = geodesy.ned_to_geodetic((n, e, 0.0), home.lat_deg, home.lon_deg, home.alt_amsl_m)
+            return MissionItem(latitude_deg=lat, longitude_deg=lon, relative_altitude_m=4.0, speed_m_s=2.0,
+                               is_fly_through=False, acceptance_radius_m=0.5, yaw_deg=float("nan"))
+
+        mis.set_return_to_launch_after_mission(True)
+        mis.upload_mission(MissionPlan([item(5.0, 0.0), item(5.0, 5.0)]))
+        act.arm()
+        mis.start_mission()
+        wait_for(lambda: tel.flight_mode() == FlightMode.MISSION, 5, "mission mode")
+        track = []
+
+        def finished():
+            track.append(tuple(sim.vehicles[0].bridge.state.p_ned_m))
+            return mis.is_mission_finished()
+
+        wait_for(finished, 90, "mission finished (MAVSDK counts the return as its last item)")
+        assert min(math.hypot(n - 5.0, e - 5.0) for n, e, _ in track) < 0.6      # the second waypoint was flown
+        assert min(math.hypot(n - 5.0, e) for n, e, _ in track) < 0.6
+        wait_for(lambda: not tel.armed(), 30, "landed and disarmed at home")
+        p = sim.vehicles[0].bridge.state.p_ned_m
+        assert math.hypot(p[0], p[1]) < 0.7

@@ -229,3 +229,32 @@ def test_sim_without_duration_runs_until_stopped(tmp_path):
     assert "simulated" in sim.p.stdout.read()
     for name in ("config.json", "hil.tlog", "groundtruth.tum", "run.rrd"):
         assert (tmp_path / name).stat().st_size > 0, name
+
+
+def test_sfly_params_export_and_import_against_a_live_vehicle(udp_port, tmp_path):
+    sim = Proc(["sim", "--gcs", f"udpout:127.0.0.1:{udp_port}", "--state-root", str(tmp_path / "state")])
+    try:
+        out = tmp_path / "vehicle.params"
+        r = subprocess.run(SFLY + ["params", "export", str(out), "--link", f"udpin:127.0.0.1:{udp_port}"],
+                           cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        lines = [l for l in out.read_text().splitlines() if l and not l.startswith("#")]
+        rows = {l.split("\t")[2]: l.split("\t") for l in lines}
+        assert len(rows) >= 60 and rows["MPC_XY_VEL_MAX"][0] == "1" and rows["SYS_FAILURE_EN"][4] == "6"
+        edited = [("\t".join(l.split("\t")[:3] + ["2.5"] + l.split("\t")[4:]) if "\tMPC_XY_CRUISE\t" in l else l)
+                  for l in out.read_text().splitlines()]
+        (tmp_path / "edited.params").write_text("\n".join(edited) + "\n")
+        r = subprocess.run(SFLY + ["params", "import", str(tmp_path / "edited.params"), "--link",
+                                   f"udpin:127.0.0.1:{udp_port}"], cwd=ROOT, env=ENV, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+    finally:
+        sim.stop()
+    # persisted by the vehicle, read offline from its state file
+    again = tmp_path / "again.params"
+    r = subprocess.run(SFLY + ["params", "export", str(again), "--state", str(tmp_path / "state" / "vehicle1" /
+                                                                              "params.json")],
+                       cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    row = [l.split("\t") for l in again.read_text().splitlines() if "\tMPC_XY_CRUISE\t" in l][0]
+    assert float(row[3]) == pytest.approx(2.5)

@@ -349,3 +349,59 @@ def test_return_to_launch_mode_and_reposition():
     assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
     assert g.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mavlink.MAV_RESULT_DENIED
     assert any("Return denied" in t for t in g.texts())
+
+
+def test_parameters_persist_per_vehicle_across_restarts(tmp_path):
+    sc = dataclasses.replace(Scenario(), plan=(), vehicles=2)
+    sim = Simulation(sc, gcs_url=None, speed=0, state_root=tmp_path)
+    fcu1, fcu2 = (v.fcu for v in sim.vehicles)
+    a, b = memory_pair("p")
+    fcu1.add_link(MavEndpoint(b, sysid=1, compid=1))
+    gcs = MavEndpoint(a, sysid=255, compid=190)
+    gcs.send(gcs.mav.param_set_encode(1, 1, b"MPC_XY_VEL_MAX", 3.5, mavlink.MAV_PARAM_TYPE_REAL32))
+    sim.run(0.1)
+    echo = [m for m in gcs.receive() if m.get_type() == "PARAM_VALUE"]
+    assert echo and echo[-1].param_value == pytest.approx(3.5)
+    assert fcu1.pos_ctl.g.v_max_xy_mps == pytest.approx(3.5)           # the controller uses it at once
+    assert (tmp_path / "vehicle1" / "params.json").exists()
+    again = Simulation(sc, gcs_url=None, speed=0, state_root=tmp_path)
+    assert again.vehicles[0].fcu.params.get("MPC_XY_VEL_MAX") == pytest.approx(3.5)
+    assert again.vehicles[0].fcu.pos_ctl.g.v_max_xy_mps == pytest.approx(3.5)
+    assert again.vehicles[1].fcu.params.get("MPC_XY_VEL_MAX") == pytest.approx(5.0)   # per vehicle
+    assert again.vehicles[1].fcu.params.get("MAV_SYS_ID") == 2
+
+
+def test_signed_gcs_link(tmp_path):
+    from common.signing import KeyStore, SigningConfig, passphrase_to_key
+    from tools import keys
+    assert keys.main(["set", "--sysid", "1", "--passphrase", "sfly secret", "--state-root", str(tmp_path)]) == 0
+    key = KeyStore(tmp_path).load(1)
+    assert key == passphrase_to_key("sfly secret")
+    sc = dataclasses.replace(Scenario(), plan=())
+    sim = Simulation(sc, gcs_url=None, speed=0, state_root=tmp_path)
+    fcu = sim.vehicles[0].fcu
+    a, b = memory_pair("signed")
+    fcu_ep = MavEndpoint(b, sysid=1, compid=1)
+    fcu.add_link(fcu_ep)
+    gcs = MavEndpoint(a, sysid=255, compid=190)
+    gcs.enable_signing(SigningConfig(key, link_id=1))
+    sim.run(1.5)
+    seen = gcs.receive()
+    assert seen and all(m.get_signed() for m in seen)                 # the vehicle signs what it sends
+    gcs.enable_signing(None)
+    arm = lambda: gcs.send(gcs.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    arm()                                                             # unsigned: dropped and counted
+    sim.run(1.6)
+    assert not [m for m in gcs.receive() if m.get_type() == "COMMAND_ACK"]
+    assert fcu_ep.stats()["rx_unsigned_dropped"] == 1 and not fcu.commander.armed
+    gcs.enable_signing(SigningConfig(passphrase_to_key("wrong"), link_id=1))
+    arm()                                                             # wrong key: dropped and counted
+    sim.run(1.7)
+    assert fcu_ep.stats()["rx_bad_signature"] == 1 and not fcu.commander.armed
+    gcs.enable_signing(SigningConfig(key, link_id=1))
+    arm()
+    sim.run(1.8)
+    acks = [m for m in gcs.receive() if m.get_type() == "COMMAND_ACK"]
+    assert acks and acks[-1].result == mavlink.MAV_RESULT_ACCEPTED and fcu.commander.armed
+    # the internal scripted-pilot link is a secure channel and stays unsigned
+    assert sim.vehicles[0].pilot.ep.signing is None

@@ -258,3 +258,37 @@ def test_sfly_params_export_and_import_against_a_live_vehicle(udp_port, tmp_path
     assert r.returncode == 0, r.stderr
     row = [l.split("\t") for l in again.read_text().splitlines() if "\tMPC_XY_CRUISE\t" in l][0]
     assert float(row[3]) == pytest.approx(2.5)
+
+
+def test_mavproxy_connects_and_fetches_every_parameter(udp_port, tmp_path):
+    """MAVProxy, unchanged, as a ground station: it sees the vehicle, its STATUSTEXT and all parameters."""
+    import shutil
+    import sys as _sys
+    mavproxy = shutil.which("mavproxy.py", path=os.path.dirname(_sys.executable))
+    if mavproxy is None:
+        pytest.skip("MAVProxy not installed (pip install MAVProxy)")
+    sim = Proc(["sim", "--gcs", f"udpout:127.0.0.1:{udp_port}", "--state-root", "none", "--duration", "120"])
+    mp = subprocess.Popen([mavproxy, f"--master=udpin:127.0.0.1:{udp_port}", "--non-interactive", "--nowait",
+                           "--cmd=param fetch"], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    lines: "queue.Queue[str]" = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(l) for l in mp.stdout], daemon=True).start()
+    got, deadline = [], time.monotonic() + 60
+    from autopilot.params import DEFINITIONS
+    want = f"Received {len(DEFINITIONS)} parameters"
+    try:
+        while time.monotonic() < deadline and not any(want in l for l in got):
+            try:
+                got.append(lines.get(timeout=1))
+            except queue.Empty:
+                pass
+    finally:
+        mp.terminate()
+        try:
+            mp.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            mp.kill()
+        sim.stop()
+    text = "".join(got)
+    assert want in text, text[-2000:]
+    assert "Takeoff to 2.0 m" in text or "Armed" in text              # STATUSTEXT shown as "AP: ..."

@@ -58,6 +58,7 @@ class CommandService:
             mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._set_mission_current,
             mavlink.MAV_CMD_DO_REPOSITION: self._reposition,
             mavlink.MAV_CMD_DO_CHANGE_SPEED: self._change_speed,
+            mavlink.MAV_CMD_INJECT_FAILURE: self._inject_failure,
         }
 
     def extend(self, command: int, handler) -> None:
@@ -222,3 +223,20 @@ class CommandService:
         speed = _f(msg.param2, -1.0)
         if speed > 0:
             self.fcu.set_cruise_speed(speed)
+
+    def _inject_failure(self, ep, msg, is_int):
+        """MAV_CMD_INJECT_FAILURE as PX4 and MAVSDK's failure plugin send it: the physical world breaks,
+        so the command goes on to the simulator over the HIL link; the FCU must find out by itself."""
+        if not self.fcu.params.get("SYS_FAILURE_EN"):
+            raise CommandRefused("Failure injection denied: SYS_FAILURE_EN is 0")
+        unit, kind, instance = int(_f(msg.param1, -1)), int(_f(msg.param2, -1)), int(_f(msg.param3, 0))
+        if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
+            raise Unsupported(f"failure unit {unit}: only FAILURE_UNIT_SYSTEM_MOTOR can be injected")
+        if kind not in (mavlink.FAILURE_TYPE_OK, mavlink.FAILURE_TYPE_OFF, mavlink.FAILURE_TYPE_STUCK):
+            raise Unsupported(f"failure type {kind} for motors")
+        if not 0 <= instance <= len(self.fcu.airframe.rotors):
+            raise CommandRefused(f"Failure injection denied: no motor {instance}")
+        sim = self.fcu.sim
+        sim.send(sim.mav.command_long_encode(0, 0, mavlink.MAV_CMD_INJECT_FAILURE, 0, unit, kind, instance, 0, 0, 0, 0))
+        self.fcu.statustext(f"Injected failure: motor {instance or 'all'} "
+                            f"{ {0: 'ok', 1: 'off', 2: 'stuck'}[kind] }", mavlink.MAV_SEVERITY_WARNING)

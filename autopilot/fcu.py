@@ -26,6 +26,7 @@ from autopilot.commander import Commander, NavInputs
 from autopilot.commands import CommandService
 from autopilot.mixer import Mixer
 from autopilot.modes import ALL_MODES, FlightMode
+from autopilot.failure_detector import DetectorConfig, RotorFailureDetector
 from autopilot.mission import MISSION, MissionService, MissionStore
 from autopilot.mission_runner import MissionRunner
 from autopilot.offboard import OffboardRejected
@@ -95,6 +96,9 @@ class Fcu:
                                           attitude_gains_from_params(p))
         self.pos_ctl = PositionController(airframe.mass_kg, airframe.thrust_max_total_n, position_gains_from_params(p))
         self.mixer = Mixer(airframe)
+        self.fault = RotorFailureDetector(airframe, DetectorConfig(loss_fraction=p.get("FD_MOT_THR")))
+        self.rotor_failure_t_us: int | None = None       # when the detector declared the failure
+        self.detected_rotor: int | None = None           # 0-based, until restart
         self.commander = Commander(commander_config_from_params(p), mission_runner_factory=self._mission_runner,
                                    rtl_runner_factory=self._rtl_runner)
         self.battery = BatteryModel(airframe.battery)
@@ -273,7 +277,13 @@ class Fcu:
             self.att_ctl.reset()
             self.motor_cmd = [math.sqrt(self.mixer.f_min_n / self.mixer.f_max_n)] * n
             self._thrust_n = self.mixer.f_min_n * n
+            self.fault.reset()
+            self.fault.prime(self.motor_cmd)
             return
+        if self.params.get("FD_MOT_EN"):
+            failed = self.fault.update(est.omega_frd_rps, self._accel, self.motor_cmd, dt)
+            if failed is not None:
+                self._on_rotor_failure(failed)
         if self._rate_sp_override is not None:
             rate_sp = self._rate_sp_override
         else:
@@ -309,6 +319,19 @@ class Fcu:
         else:
             self.pos_ctl.reset()
             self._q_sp = self.att_est.q
+
+    def _on_rotor_failure(self, index0: int) -> None:
+        """The LLP found a rotor gone: the pre-computed allocation for it, and a smaller envelope."""
+        self.rotor_failure_t_us = self.t_us
+        self.detected_rotor = index0
+        engaged = bool(self.params.get("CA_FAILURE_MODE"))
+        if engaged:
+            self.mixer.set_failed_rotor(index0)
+            envelope = self.mixer.max_thrust_n / self.airframe.thrust_max_total_n
+            self.pos_ctl.thrust_limit_fraction = min(self.pos_ctl.g.thrust_max_fraction, 0.95 * envelope)
+        text = f"Motor {index0 + 1} failure detected" + (": redundancy control" if engaged else "")
+        log.warning("vehicle %d: %s at t = %.3f s", self.cfg.sysid, text, self.t_us * 1e-6)
+        self.statustext(text, mavlink.MAV_SEVERITY_CRITICAL)
 
     def nav_inputs(self) -> NavInputs:
         return NavInputs(
@@ -530,6 +553,8 @@ class Fcu:
             health &= ~S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         if not self.estimator_ok:
             health &= ~S.MAV_SYS_STATUS_AHRS
+        if self.detected_rotor is not None:
+            health &= ~S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
         if self.battery.remaining < self.commander.cfg.arm_battery_min:
             health &= ~S.MAV_SYS_STATUS_SENSOR_BATTERY
         nav = self.nav_inputs()

@@ -2,13 +2,17 @@
 
 As PX4's control_allocator: the effectiveness matrix B maps rotor thrusts f (N,
 upwards along body -z) to the wrench [Mx, My, Mz, T] (N m about body FRD axes,
-total thrust N). Allocation is the pseudo-inverse with yaw given up first and the
-collective shifted next when a rotor saturates. A failed rotor is a changed
-matrix (`with_rotor_removed`), not a special case in the controller.
+total thrust N). The allocation is linear, f = P_rp [Mx, My] + p_yaw Mz + p_T T,
+with per-rotor bounds; when a rotor saturates, yaw is given up first, then the
+collective is shifted, then roll/pitch scaled.
+
+A failed rotor is a changed allocation, not a special case in the controller
+(paper Fig. 2): the failed rotor is removed, the rotor opposite it runs reversible
+around zero and alone controls yaw, and the other four take thrust, roll and
+pitch. The matrices for each of the six cases are pre-computed.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +30,58 @@ def effectiveness_matrix(airframe: Airframe) -> np.ndarray:
     return np.array(cols).T
 
 
+def opposite_rotor(airframe: Airframe, index0: int) -> int:
+    """The 0-based index of the rotor diametrically opposite rotor index0."""
+    p = np.array(airframe.rotors[index0].p_in_body_m[:2])
+    dots = [float(np.dot(p, r.p_in_body_m[:2])) for r in airframe.rotors]
+    return int(np.argmin(dots))
+
+
+@dataclass(frozen=True)
+class AllocationMatrices:
+    """The linear allocation f = rp @ [Mx, My] + yaw * Mz + thr * T and the rotor bounds."""
+    rp: np.ndarray        # n x 2
+    yaw: np.ndarray       # n
+    thr: np.ndarray       # n
+    lo: np.ndarray        # n, N
+    hi: np.ndarray        # n, N
+    failed: int | None    # 0-based failed rotor, None = all healthy
+
+    @property
+    def max_thrust_n(self) -> float:
+        """The largest collective with zero moments (Table 1's figure, neglecting control margins)."""
+        pos = self.thr > 1e-12
+        return float(np.min(self.hi[pos] / self.thr[pos]))
+
+
+def nominal_allocation(airframe: Airframe, idle_fraction: float) -> AllocationMatrices:
+    B = effectiveness_matrix(airframe)
+    P = np.linalg.pinv(B)
+    n = B.shape[1]
+    f_max = airframe.motor.thrust_max_n
+    return AllocationMatrices(P[:, 0:2], P[:, 2], P[:, 3], np.full(n, idle_fraction * f_max), np.full(n, f_max), None)
+
+
+def failure_allocation(airframe: Airframe, failed: int, idle_fraction: float) -> AllocationMatrices:
+    """Paper Fig. 2 for rotor `failed` (0-based), as the pseudo-inverse of the five remaining
+    columns. In the hexagon the rotor j opposite the failed one is then fully determined by the
+    yaw moment and the moment about the axis across the j-failed line: with zero moments it
+    carries no thrust, so it runs reversible around zero and controls yaw, while the four
+    others take the collective (a quarter each), roll and pitch."""
+    B = effectiveness_matrix(airframe)
+    n = B.shape[1]
+    j = opposite_rotor(airframe, failed)
+    alive = [k for k in range(n) if k != failed]
+    P = np.zeros((n, 4))
+    P[alive, :] = np.linalg.pinv(B[:, alive])
+    f_max = airframe.motor.thrust_max_n
+    lo = np.full(n, idle_fraction * f_max)
+    hi = np.full(n, f_max)
+    lo[j] = -f_max                          # the yaw rotor reverses
+    lo[failed] = hi[failed] = 0.0
+    return AllocationMatrices(P[:, 0:2], P[:, 2], P[:, 3], lo, hi, failed)
+
+
 @dataclass
 class Allocation:
     thrust_n: np.ndarray           # per rotor, N
@@ -40,42 +96,50 @@ class Mixer:
         self.f_min_n = idle_fraction * self.f_max_n
         self.n = len(airframe.rotors)
         self.B = effectiveness_matrix(airframe)
-        self.set_effectiveness(self.B)
+        self.nominal = nominal_allocation(airframe, idle_fraction)
+        self.failure_cases = tuple(failure_allocation(airframe, i, idle_fraction) for i in range(self.n))
+        self.m = self.nominal
 
-    def set_effectiveness(self, B: np.ndarray) -> None:
-        self.B = B
-        self.B_pinv = np.linalg.pinv(B)
-        self._rp = self.B_pinv[:, 0:2]
-        self._yaw = self.B_pinv[:, 2]
-        self._thr = self.B_pinv[:, 3]
+    @property
+    def failed_rotor(self) -> int | None:
+        return self.m.failed
+
+    @property
+    def max_thrust_n(self) -> float:
+        return self.m.max_thrust_n
+
+    def set_failed_rotor(self, index0: int | None) -> None:
+        """Switch to the pre-computed allocation for a failed rotor (None: all healthy)."""
+        self.m = self.nominal if index0 is None else self.failure_cases[index0]
 
     def allocate(self, mx_nm: float, my_nm: float, mz_nm: float, thrust_n: float) -> Allocation:
-        lo, hi = self.f_min_n, self.f_max_n
-        f = self._rp @ np.array([mx_nm, my_nm]) + self._thr * thrust_n
-        saturated = False
-        # 1. roll/pitch + thrust: shift the collective to fit, then scale roll/pitch if it cannot.
-        f = self._shift_into(f, lo, hi)
-        if f.min() < lo - 1e-9 or f.max() > hi + 1e-9:
+        m = self.m
+        lo, hi = m.lo, m.hi
+        base = m.thr * thrust_n
+        f_rp = m.rp @ np.array([mx_nm, my_nm])
+        f = self._fit_collective(base + f_rp, m.thr, lo, hi)
+        saturated = not np.allclose(f, base + f_rp)         # the collective had to move
+        if np.any(f < lo - 1e-9) or np.any(f > hi + 1e-9):
+            # roll/pitch cannot be had in full at any collective: the largest share that can (bisection)
             saturated = True
-            base = self._thr * thrust_n
-            diff = f - base
-            k = 1.0
-            for fi, bi in zip(f, base):
-                d = fi - bi
-                if fi > hi and d > 0:
-                    k = min(k, (hi - bi) / d)
-                elif fi < lo and d < 0:
-                    k = min(k, (lo - bi) / d)
-            f = base + max(0.0, k) * diff
+            k_lo, k_hi = 0.0, 1.0
+            f = self._fit_collective(base, m.thr, lo, hi)
+            for _ in range(10):
+                k = 0.5 * (k_lo + k_hi)
+                trial = self._fit_collective(base + k * f_rp, m.thr, lo, hi)
+                if np.all(trial >= lo - 1e-9) and np.all(trial <= hi + 1e-9):
+                    k_lo, f = k, trial
+                else:
+                    k_hi = k
             f = np.clip(f, lo, hi)
-        # 2. yaw: add as much as fits.
-        fy = self._yaw * mz_nm
+        # yaw: add as much as fits
+        fy = m.yaw * mz_nm
         k = 1.0
-        for fi, di in zip(f, fy):
-            if di > 0 and fi + di > hi:
-                k = min(k, max(0.0, (hi - fi) / di))
-            elif di < 0 and fi + di < lo:
-                k = min(k, max(0.0, (lo - fi) / di))
+        for fi, di, l, h in zip(f, fy, lo, hi):
+            if di > 0 and fi + di > h:
+                k = min(k, max(0.0, (h - fi) / di))
+            elif di < 0 and fi + di < l:
+                k = min(k, max(0.0, (l - fi) / di))
         if k < 1.0:
             saturated = True
         f = np.clip(f + k * fy, lo, hi)
@@ -83,11 +147,16 @@ class Mixer:
         return Allocation(f, cmd, saturated, k)
 
     @staticmethod
-    def _shift_into(f: np.ndarray, lo: float, hi: float) -> np.ndarray:
-        """Move the collective so that f fits [lo, hi], as far as the other side allows."""
-        top, bottom = float(f.max()), float(f.min())
-        if top > hi and bottom >= lo:
-            return f - min(top - hi, bottom - lo)
-        if bottom < lo and top <= hi:
-            return f + min(lo - bottom, hi - top)
-        return f
+    def _fit_collective(f: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Move f along the collective direction d into [lo, hi] as far as possible, by the
+        smallest shift; rotors that d does not move keep their value."""
+        if np.all(f >= lo) and np.all(f <= hi):
+            return f
+        moving = d > 1e-12
+        t_min = np.max((lo[moving] - f[moving]) / d[moving])
+        t_max = np.min((hi[moving] - f[moving]) / d[moving])
+        if t_min <= t_max:
+            t = min(max(0.0, t_min), t_max)
+        else:
+            t = 0.5 * (t_min + t_max)          # no fit: share the violation between top and bottom
+        return f + t * d

@@ -264,6 +264,11 @@ DEFINITIONS: tuple[ParamDef, ...] = (
     _real("COM_ARM_BAT_MIN", _cmd("arm_battery_min", 0.1), 0.0, 0.9, "norm",
           "Arming refused below this remaining charge fraction; 0 disables"),
     _int("SYS_FAILURE_EN", 0, 0, 1, "", "Enable failure injection (MAV_CMD_INJECT_FAILURE): 0 off, 1 on"),
+    # --- rotor failure: detection and redundancy (paper Fig. 2) ----------------------------
+    _int("FD_MOT_EN", 1, 0, 1, "", "Detect a failed rotor from IMU residuals against the commands: 0 off, 1 on"),
+    _real("FD_MOT_THR", 0.5, 0.1, 1.0, "", "Detection: share of a rotor's expected thrust that must be missing"),
+    _int("CA_FAILURE_MODE", 1, 0, 1, "",
+         "On a detected rotor failure: 0 ignore, 1 switch to the redundancy allocation (as PX4's CA_FAILURE_MODE)"),
     _int("MAV_SYS_ID", 1, 1, 255, "", "MAVLink system id of this vehicle; takes effect on restart",
          reboot_required=True),
     # --- estimator noise assumptions ----------------------------------------------------

@@ -129,6 +129,8 @@ class HilBridge:
         self._sent_wall = 0.0
         self._silent_since_wall: float | None = None
         self._reported_silent = False
+        self.failure_events: list[tuple[float, int, int]] = []   # (t_s, motor, FAILURE_TYPE_*)
+        self._scheduled: list[tuple[int, int, int]] = []
         self.state: FdmState = fdm.state()
 
     @property
@@ -215,9 +217,29 @@ class HilBridge:
         self.lockstep = bool(msg.flags & LOCKSTEP_FLAG)
         self.awaiting = False
 
+    def inject_failure(self, motor: int, kind: int) -> None:
+        """Break (or mend) motor `motor` (1-based, 0 = all): FAILURE_TYPE_OFF no thrust, STUCK frozen speed."""
+        mode = {mavlink.FAILURE_TYPE_OK: 0, mavlink.FAILURE_TYPE_OFF: 1, mavlink.FAILURE_TYPE_STUCK: 2}[kind]
+        targets = range(len(self.controls)) if motor == 0 else [motor - 1]
+        for i in targets:
+            self.fdm.set_rotor_failure(i, mode)
+        self.failure_events.append((self.t_us * 1e-6, motor, kind))
+        log.info("motor %s: failure type %d at t = %.3f s", motor or "all", kind, self.t_us * 1e-6)
+
+    def schedule_failures(self, steps) -> None:
+        """Scenario failures: (t_s, motor 1..n or 0 = all, FAILURE_TYPE_*), applied at their sim time."""
+        self._scheduled = sorted(((int(round(t * 1e6)), m, k) for t, m, k in steps), reverse=True)
+
     def _on_command(self, msg) -> None:
         result = mavlink.MAV_RESULT_UNSUPPORTED
-        if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+        if msg.command == mavlink.MAV_CMD_INJECT_FAILURE:
+            unit, kind, motor = int(msg.param1), int(msg.param2), int(msg.param3)
+            if unit == mavlink.FAILURE_UNIT_SYSTEM_MOTOR and kind in (0, 1, 2) and 0 <= motor <= len(self.controls):
+                self.inject_failure(motor, kind)
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
+        elif msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             if int(msg.param1) == mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
                 interval = int(msg.param2)
                 self._truth_due.set_interval_us(interval if interval > 0 else 0)
@@ -229,6 +251,9 @@ class HilBridge:
 
     def advance(self) -> None:
         """Apply the latest motor commands and step the physics by one HIL period."""
+        while self._scheduled and self._scheduled[-1][0] <= self.t_us:
+            _, motor, kind = self._scheduled.pop()
+            self.inject_failure(motor, kind)
         self.fdm.set_motor_commands(self.controls)
         self.fdm.step(self.ticks_per_exchange)
         self.tick += self.ticks_per_exchange

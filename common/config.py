@@ -45,6 +45,16 @@ class PlanStep:
 
 
 @dataclass(frozen=True)
+class FailureStep:
+    """A failure the world suffers at a simulation time (the FCU is not told)."""
+    t_s: float
+    motor: int                       # 1..n, 0 = all
+    type: str = "off"                # off | stuck | ok
+
+    TYPES = {"ok": 0, "off": 1, "stuck": 2}   # MAVLink FAILURE_TYPE_*
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "hover"
     seed: int = 1
@@ -62,6 +72,8 @@ class Scenario:
         PlanStep(1.5, "takeoff", 2.0),
         PlanStep(38.0, "land"),
     )
+    failures: tuple[FailureStep, ...] = ()
+    params: dict = field(default_factory=dict)     # FCU parameters set at start, e.g. {SYS_FAILURE_EN = 1}
 
     def validate(self) -> "Scenario":
         if self.vehicles < 1 or self.vehicles > 32:
@@ -76,11 +88,17 @@ class Scenario:
         for step in self.plan:
             if step.command not in PlanStep.COMMANDS:
                 raise ScenarioError(f"plan: unknown command '{step.command}' (known: {', '.join(PlanStep.COMMANDS)})")
+        for f in self.failures:
+            if f.type not in FailureStep.TYPES:
+                raise ScenarioError(f"failures: unknown type '{f.type}' (known: {', '.join(FailureStep.TYPES)})")
+            if not isinstance(f.motor, int) or f.motor < 0:
+                raise ScenarioError(f"failures: motor {f.motor!r} must be 1..n or 0 for all")
         return self
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["plan"] = [dataclasses.asdict(s) for s in self.plan]
+        d["failures"] = [dataclasses.asdict(f) for f in self.failures]
         return d
 
 
@@ -97,10 +115,15 @@ def _build(cls, data: dict, where: str):
         sub = {"origin": Origin, "sensors": SensorSwitches}.get(name) if cls is Scenario else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}[{name}]")
-        elif cls is Scenario and name == "plan":
+        elif cls is Scenario and name in ("plan", "failures"):
             if not isinstance(value, list):
-                raise ScenarioError(f"{where}: plan must be an array of tables ([[plan]])")
-            kwargs[name] = tuple(_build(PlanStep, s, f"{where}[[plan]] #{i + 1}") for i, s in enumerate(value))
+                raise ScenarioError(f"{where}: {name} must be an array of tables ([[{name}]])")
+            item = PlanStep if name == "plan" else FailureStep
+            kwargs[name] = tuple(_build(item, s, f"{where}[[{name}]] #{i + 1}") for i, s in enumerate(value))
+        elif cls is Scenario and name == "params":
+            if not isinstance(value, dict):
+                raise ScenarioError(f"{where}: params must be a table ([params])")
+            kwargs[name] = dict(value)
         else:
             kwargs[name] = value
     try:

@@ -23,7 +23,7 @@ from autopilot.telemetry import ONBOARD_RATES_HZ
 from bridge.fdm import FlightDynamics
 from bridge.hil import BridgeConfig, BridgeError, HilBridge
 from common import geodesy
-from common.config import Origin, Scenario, write_effective
+from common.config import FailureStep, Origin, Scenario, write_effective
 from common.errors import SflyError
 from common.links import memory_pair, open_link
 from common.mavlink_io import MavEndpoint
@@ -106,6 +106,7 @@ class Simulation:
                            BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz,
                                         sensors=sc.sensors, sysid=sysid),
                            seed=sc.seed * 1000 + sysid)
+        bridge.schedule_failures([(f.t_s, f.motor, FailureStep.TYPES[f.type]) for f in sc.failures])
         fcu_sim_ep = MavEndpoint(fcu_end, sysid=sysid, compid=1)
         links = []
         url = gcs_url_for(self.gcs_url, i)
@@ -114,6 +115,11 @@ class Simulation:
         pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
         state_dir = None if self.state_root is None else Path(self.state_root) / f"vehicle{sysid}"
         fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home, state_dir=state_dir), fcu_sim_ep, links)
+        for name, value in sc.params.items():
+            try:
+                fcu.params.set(name, value, persist=False)
+            except SflyError as exc:
+                raise SflyError(f"scenario params: {exc}") from None
         fcu.add_link(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock),
                      ONBOARD_RATES_HZ, internal=True)
         record = VehicleRecord(sysid, len(self.airframe.rotors))
@@ -171,6 +177,8 @@ class Simulation:
         if self.out_dir is not None:
             for v in self.vehicles:
                 write_tum(self.vehicle_folder(v.sysid) / "groundtruth.tum", v.record.truth_array())
+            for v in self.vehicles:
+                self._plot(v)
             try:
                 write_rerun(self.out_dir / "run.rrd", [v.record for v in self.vehicles],
                             [v.offset_ned_m for v in self.vehicles])
@@ -183,6 +191,23 @@ class Simulation:
             }, self.out_dir / "config.json")
         return summary
 
+    def _plot(self, v: Vehicle) -> None:
+        """flight.png: motor commands, setpoints against truth, attitude (paper Fig. 12)."""
+        from autopilot.mixer import opposite_rotor
+        from tools.plots import plot_flight
+        names = {0: "ok", 1: "off", 2: "stuck"}
+        events = [(t, f"motor {m or 'all'} {names.get(k, k)}") for t, m, k in v.bridge.failure_events]
+        emphasise = None
+        if v.fcu.detected_rotor is not None:
+            i = v.fcu.detected_rotor
+            events.append((v.fcu.rotor_failure_t_us * 1e-6, f"motor {i + 1} detected"))
+            emphasise = {i + 1: "grey", opposite_rotor(self.airframe, i) + 1: "red"}
+        try:
+            plot_flight(v.record, self.vehicle_folder(v.sysid) / "flight.png", events=events,
+                        title=f"vehicle {v.sysid}", emphasise=emphasise)
+        except Exception as exc:      # a plotting failure must not lose the rest of the run folder
+            log.error("could not plot vehicle %d: %s", v.sysid, exc)
+
     def summary(self) -> dict:
         out = {"sim_time_s": self.t_us * 1e-6, "wall_time_s": self.wall_s,
                "real_time_factor": (self.t_us * 1e-6 / self.wall_s) if self.wall_s > 0 else math.inf,
@@ -194,6 +219,9 @@ class Simulation:
                  "final_altitude_m": float(alt[-1]), "armed_at_end": v.bridge.armed,
                  "hover": hover_stats(truth, v.record.setpoints),
                  "commands": [(round(t, 2), c, r) for t, c, r in v.pilot.results],
+                 "failures_injected": v.bridge.failure_events,
+                 "rotor_failure_detected": None if v.fcu.detected_rotor is None else {
+                     "motor": v.fcu.detected_rotor + 1, "t_s": v.fcu.rotor_failure_t_us * 1e-6},
                  "hil_link": v.bridge.ep.stats()}
             out["vehicles"].append(s)
         return out

@@ -1,0 +1,115 @@
+"""Single-rotor failure detection in the LLP, from signals the vehicle really has.
+
+The FireFly's ESCs report no speed over HIL, so detection uses the IMU against the
+commands the LLP itself sent:
+
+- the expected rotor thrusts: the motor commands through the airframe's motor model
+  (first-order speed lag, thrust ~ speed^2), the same model the FCU's mixer inverts;
+- a generalised-momentum observer (as used for collision detection on manipulators):
+  r = K (J w - integral(M_expected - w x J w + r) dt) converges with time constant 1/K
+  to the moment the expected thrusts do not explain, without differentiating the gyro;
+- the thrust residual: the measured specific force along body z (times the mass)
+  against the expected collective, low-pass filtered with the same time constant.
+
+A rotor i that loses thrust d leaves the residual wrench -d * B[:, i]: its roll/pitch
+moment points at the rotor's arm and the collective drops by d. Each rotor's column
+is fitted to the residual; a rotor is declared failed when the fit explains most of
+the residual, the thrust it has lost exceeds a share of what it should give, and
+both hold for a trigger time. Wind, drag and payload errors act on the collective
+or on every arm alike and so fit no single rotor.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from airframes.spec import Airframe
+from autopilot.mixer import effectiveness_matrix
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    observer_gain: float = 60.0          # 1/s: residual time constant ~17 ms
+    loss_fraction: float = 0.5           # FD_MOT_THR: share of a rotor's expected thrust lost
+    min_loss_n: float = 0.4              # never declare a loss smaller than this
+    fit_min: float = 0.85                # cos^2 between the residual and the rotor's column
+    trigger_s: float = 0.010             # the condition must hold this long
+
+
+class RotorFailureDetector:
+    def __init__(self, airframe: Airframe, cfg: DetectorConfig = DetectorConfig()):
+        self.cfg = cfg
+        self.B = effectiveness_matrix(airframe)
+        self.n = self.B.shape[1]
+        self.J = (airframe.ixx_kgm2, airframe.iyy_kgm2, airframe.izz_kgm2)
+        self.mass_kg = airframe.mass_kg
+        self.f_max_n = airframe.motor.thrust_max_n
+        self.tau_s = airframe.motor.time_constant_s
+        self.arm_m = float(np.mean([r.arm_m for r in airframe.rotors]))
+        # rotor signatures in [Mx / arm, My / arm, T] (yaw is too weak to identify a rotor)
+        sig = np.vstack([self.B[0] / self.arm_m, self.B[1] / self.arm_m, self.B[3]])
+        self._sig = sig
+        self._sig_norm2 = np.sum(sig * sig, axis=0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.w_exp = np.zeros(self.n)            # expected normalised rotor speeds
+        self._int = None
+        self._p0 = None
+        self.r_moment_nm = np.zeros(3)
+        self.r_thrust_n = 0.0
+        self._held_s = 0.0
+        self._candidate = -1
+        self.failed: int | None = None
+        self.loss_n = np.zeros(self.n)
+        self.fit = np.zeros(self.n)
+        self.peak_ratio = 0.0                    # largest (loss / threshold) seen with a good fit
+
+    def prime(self, commands) -> None:
+        """Set the motor model to steady state at these commands (e.g. when it is switched on in flight)."""
+        self.w_exp = np.asarray(commands, dtype=float).copy()
+
+    def update(self, omega_frd_rps, accel_frd_mps2, commands, dt_s: float) -> int | None:
+        """One LLP tick with the commands that were sent for this tick; returns the 0-based index
+        of a rotor newly found failed, else None."""
+        cfg = self.cfg
+        u = np.asarray(commands, dtype=float)
+        self.w_exp += (u - self.w_exp) * (dt_s / self.tau_s)
+        f_exp = self.f_max_n * self.w_exp * np.abs(self.w_exp)
+        wrench = self.B @ f_exp
+        wx, wy, wz = omega_frd_rps
+        jx, jy, jz = self.J
+        p = np.array([jx * wx, jy * wy, jz * wz])
+        gyro = np.array([(jz - jy) * wy * wz, (jx - jz) * wz * wx, (jy - jx) * wx * wy])   # w x J w
+        if self._int is None:
+            self._int = np.zeros(3)
+            self._p0 = p
+            self.r_thrust_n = 0.0
+        self._int += (wrench[:3] - gyro + self.r_moment_nm) * dt_s
+        self.r_moment_nm = cfg.observer_gain * (p - self._p0 - self._int)
+        thrust_meas = -self.mass_kg * accel_frd_mps2[2]
+        a = min(1.0, cfg.observer_gain * dt_s)
+        self.r_thrust_n += a * ((thrust_meas - wrench[3]) - self.r_thrust_n)
+        if self.failed is not None:
+            return None
+        r = np.array([self.r_moment_nm[0] / self.arm_m, self.r_moment_nm[1] / self.arm_m, self.r_thrust_n])
+        rr = float(r @ r)
+        proj = self._sig.T @ r                                   # b_i . r
+        self.loss_n = -proj / self._sig_norm2                    # thrust each rotor would have lost
+        self.fit = proj * proj / (self._sig_norm2 * rr) if rr > 1e-12 else np.zeros(self.n)
+        i = int(np.argmax(np.abs(self.loss_n) * (self.fit >= cfg.fit_min)))
+        threshold = max(cfg.min_loss_n, cfg.loss_fraction * abs(f_exp[i]))
+        ratio = abs(self.loss_n[i]) / threshold if self.fit[i] >= cfg.fit_min else 0.0
+        self.peak_ratio = max(self.peak_ratio, ratio)
+        if ratio >= 1.0:
+            self._held_s = self._held_s + dt_s if i == self._candidate else dt_s
+            self._candidate = i
+            if self._held_s >= cfg.trigger_s - 1e-9:
+                self.failed = i
+                return i
+        else:
+            self._held_s = 0.0
+            self._candidate = -1
+        return None

@@ -168,3 +168,28 @@ def test_mavsdk_params_and_mission(udp_port):
         wait_for(lambda: not tel.armed(), 30, "landed and disarmed at home")
         p = sim.vehicles[0].bridge.state.p_ned_m
         assert math.hypot(p[0], p[1]) < 0.7
+
+
+def test_mavsdk_failure_plugin_cuts_a_motor_and_the_vehicle_flies_on(udp_port):
+    from mavsdk.plugins.failure import Failure, FailureError, FailureType, FailureUnit
+    from mavsdk.plugins.param import Param
+    with flying_sim(udp_port) as sim, mavsdk_on(udp_port) as m:
+        system = m.first_autopilot(10.0)
+        tel, act, par, fail = Telemetry(system), Action(system), Param(system), Failure(system)
+        wait_for(lambda: tel.health().is_armable, 10, "is_armable")
+        act.arm()
+        act.set_takeoff_altitude(3.0)
+        act.takeoff()
+        wait_for(lambda: tel.position().relative_altitude_m > 2.9, 20, "3 m")
+        with pytest.raises(FailureError):                       # refused unless SYS_FAILURE_EN
+            fail.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 5)
+        par.set_param_int("SYS_FAILURE_EN", 1)
+        fail.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 5)
+        v = sim.vehicles[0]
+        wait_for(lambda: v.fcu.detected_rotor == 4, 5, "motor 5 detected")
+        time.sleep(3.0)
+        e = tel.attitude_euler()
+        assert abs(e.roll_deg) < 3.0 and abs(e.pitch_deg) < 3.0
+        assert tel.position().relative_altitude_m == pytest.approx(3.0, abs=0.3)
+        act.land()
+        wait_for(lambda: not tel.armed(), 40, "landed on five rotors and disarmed")

@@ -20,7 +20,6 @@ or on every arm alike and so fit no single rotor.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -10,6 +10,7 @@ timeouts towards ground stations (which live on the wall clock) are the services
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -38,12 +39,12 @@ from autopilot.params import (DEFINITIONS, PARAM_GROUP, STREAM_RATE_MESSAGES, Pa
 from autopilot.position import PositionController
 from autopilot.position_estimator import PositionEstimator
 from autopilot.signing_service import SigningService
-from autopilot.telemetry import DEFAULT_RATES_HZ, LinkStreams, message_id
+from autopilot.telemetry import DEFAULT_RATES_HZ, LinkStreams
 from common import geodesy
 from common.config import Origin
 from common.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
 from common.mavlink_io import MavEndpoint
-from common.rotations import quat_to_euler, rotate_f
+from common.rotations import quat_to_euler
 from common.signing import KeyStore
 
 log = logging.getLogger(__name__)
@@ -152,7 +153,6 @@ class Fcu:
 
     def _on_param(self, name: str, value) -> None:
         """A parameter changed: rebuild the settings of the part it belongs to."""
-        import dataclasses
         group = PARAM_GROUP.get(name)
         p = self.params
         if group == "attitude":
@@ -361,7 +361,6 @@ class Fcu:
         self.sim.send(self.sim.mav.hil_actuator_controls_encode(self.t_us, controls, mode, 1))   # flags 1 = lockstep
 
     def set_cruise_speed(self, speed_mps: float) -> None:
-        import dataclasses
         self.commander.cfg = dataclasses.replace(self.commander.cfg, cruise_speed_mps=speed_mps)
 
     # ------------------------------------------------------------------ missions

@@ -102,7 +102,6 @@ def cmd_bridge(args) -> int:
     import airframes
     from bridge.fdm import FlightDynamics
     from bridge.hil import BridgeConfig, HilBridge, check_link_capacity
-    from common import geodesy
     from common.links import open_link
     from common.mavlink_io import MavEndpoint
     from common.tlog import TlogWriter

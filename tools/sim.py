@@ -234,7 +234,7 @@ def hover_stats(truth: np.ndarray, setpoints: list) -> dict | None:
     sp = np.array(setpoints)
     # longest run of an unchanged setpoint
     same = np.all(np.abs(np.diff(sp[:, 1:4], axis=0)) < 1e-6, axis=1)
-    best, start, run_start = (0, 0, 0), 0, 0
+    best, run_start = (0, 0, 0), 0
     for i, s in enumerate(same):
         if not s:
             run_start = i + 1

@@ -100,7 +100,7 @@ def fly_with_pymavlink(gcs, hover_until_s: float, timeout_s: float = 120.0) -> d
 
 def test_hover_over_virtual_serial_at_921600_baud_in_two_processes(vserial, udp_port, tmp_path):
     a, b = vserial
-    bridge = Proc(["bridge", "--autopilot", f"{a},921600", "--hil-rate", "250", "--duration", "48",
+    bridge = Proc(["bridge", "--autopilot", f"{a},921600", "--duration", "48",       # serial: 250 Hz by default
                    "--speed", "3", "--out", str(tmp_path)])
     autopilot = Proc(["autopilot", "--sim", f"{b},921600", "--gcs", f"udpout:127.0.0.1:{udp_port}"])
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, source_component=190)
@@ -123,6 +123,11 @@ def test_hover_over_virtual_serial_at_921600_baud_in_two_processes(vserial, udp_
     tlog = mavutil.mavlink_connection(str(tmp_path / "hil.tlog"))
     m = tlog.recv_match(type="HIL_ACTUATOR_CONTROLS")
     assert m is not None and m.flags & 1                                   # lockstep
+    t = []
+    while len(t) < 3 and (m := tlog.recv_match()) is not None:
+        if m.get_type() == "HIL_SENSOR":
+            t.append(m.time_usec)
+    assert t[2] - t[1] == t[1] - t[0] == 4000                               # PX4's 250 Hz on a serial line
 
 
 def test_silent_autopilot_is_reported_within_a_second(tcp_port):

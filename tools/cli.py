@@ -113,7 +113,12 @@ def cmd_bridge(args) -> int:
     cfg = BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz, sensors=sc.sensors,
                        sysid=sysid, peer_timeout_s=args.peer_timeout)
     link = open_link(url)
-    check_link_capacity(cfg, getattr(link, "baud", None), af)
+    baud = getattr(link, "baud", None)
+    if baud is not None and args.hil_rate is None and args.scenario is None:
+        # a serial line without a rate asked for: PX4's 250 Hz rather than the 1 kHz of fast links
+        import dataclasses
+        cfg = dataclasses.replace(cfg, hil_rate_hz=250)
+    check_link_capacity(cfg, baud, af)
     o = sc.origin
     fdm = FlightDynamics(af, lat0_deg=o.lat_deg, lon0_deg=o.lon_deg, alt0_amsl_m=o.alt_amsl_m,
                          dt_s=1.0 / sc.physics_rate_hz)
@@ -228,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bridge", help="run the simulator half: JSBSim, sensors, HIL link")
     b.add_argument("--autopilot", help=f"link to the autopilot (default tcpin:0.0.0.0:{HIL_PORT} + instance)")
     b.add_argument("--instance", type=int, default=0, help="vehicle instance: port offset, sysid = instance + 1")
-    b.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (1000; 250 = PX4's, for serial)")
+    b.add_argument("--hil-rate", type=int, help="HIL exchange rate in Hz (default 1000; 250, PX4's, on serial links)")
     b.add_argument("--scenario", help="scenario TOML file")
     b.add_argument("--seed", type=int)
     b.add_argument("--duration", type=float, help="simulated seconds (default: until stopped)")

@@ -362,6 +362,7 @@ class _StreamLink(_LinkBase):
         super().__init__(url)
         self._lock = threading.RLock()
         self._txq = bytearray()
+        self.tx_queue_max_bytes = TX_QUEUE_MAX_BYTES    # raised by users of large messages (camera frames)
 
     # -- subclass hooks
     def _ensure(self) -> bool: raise NotImplementedError
@@ -413,7 +414,7 @@ class _StreamLink(_LinkBase):
             if self._txq and not self._flush():
                 self._drop(len(data), "connection lost")
                 return
-            if len(self._txq) + len(data) > TX_QUEUE_MAX_BYTES:
+            if len(self._txq) + len(data) > self.tx_queue_max_bytes:
                 self._drop(len(data), "output buffer full")
                 return
             self._txq += data
@@ -445,6 +446,13 @@ class _StreamLink(_LinkBase):
             out = b"".join(chunks)
             self.rx_bytes += len(out)
             return out
+
+    def flush_pending(self) -> bool:
+        """Push queued output without reading; True when nothing is left waiting."""
+        with self._lock:
+            if self._closed or not self._ensure():
+                return False
+            return not self._txq or self._flush()
 
     def fileno(self) -> int | None:
         with self._lock:

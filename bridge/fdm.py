@@ -257,6 +257,10 @@ class FlightDynamics:
         for n, x in zip(self._cmd_nodes, u):
             n.set_double_value(float(x))
 
+    def set_terrain_height(self, height_m: float) -> None:
+        """The ground under the vehicle is height_m above the flat datum (a world's DEM, for contact)."""
+        self._fdm["position/terrain-elevation-asl-ft"] = (self.ground_alt_amsl_m + float(height_m)) / M_PER_FT
+
     def set_rotor_failure(self, index0: int, mode: int) -> None:
         """Fail rotor index0 (0-based): ROTOR_FAIL_NONE, _OFF or _STUCK."""
         if not 0 <= index0 < self.n_rotors:

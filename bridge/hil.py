@@ -130,6 +130,9 @@ class HilBridge:
         self._silent_since_wall: float | None = None
         self._reported_silent = False
         self.failure_events: list[tuple[float, int, int]] = []   # (t_s, motor, FAILURE_TYPE_*)
+        self.world = None                                        # bridge.world.World: ground contact on its DEM
+        self.world_offset_ned_m = (0.0, 0.0)                     # this vehicle's origin in the world frame
+        self.last_imu = None                                     # the IMU reading sent in the last HIL_SENSOR
         self._scheduled: list[tuple[int, int, int]] = []
         self.state: FdmState = fdm.state()
 
@@ -162,7 +165,7 @@ class HilBridge:
                 int(round(vd * 100)), 65535, 12, 0, 0))
         if self._truth_due.due(t):
             msgs.append(self._truth_message(st, t))
-        imu = self.imu.sample(t, st.omega_frd_rps, st.f_frd_mps2)
+        imu = self.last_imu = self.imu.sample(t, st.omega_frd_rps, st.f_frd_mps2)
         bits = ACCEL_BITS | GYRO_BITS
         mag = (0.0, 0.0, 0.0)
         if self._mag_due.due(t):
@@ -254,6 +257,10 @@ class HilBridge:
         while self._scheduled and self._scheduled[-1][0] <= self.t_us:
             _, motor, kind = self._scheduled.pop()
             self.inject_failure(motor, kind)
+        if self.world is not None:
+            n0, e0 = self.world_offset_ned_m
+            p = self.state.p_ned_m
+            self.fdm.set_terrain_height(self.world.height_at(p[0] + n0, p[1] + e0))
         self.fdm.set_motor_commands(self.controls)
         self.fdm.step(self.ticks_per_exchange)
         self.tick += self.ticks_per_exchange

@@ -228,3 +228,29 @@ def test_unknown_command_is_answered_unsupported():
     acks = [m for m in gcs.receive() if m.get_type() == "COMMAND_ACK"]
     assert [(m.command, m.result) for m in acks] == [(31337, mavutil.mavlink.MAV_RESULT_UNSUPPORTED),
                                                      (mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, mavutil.mavlink.MAV_RESULT_DENIED)]
+
+
+def test_ground_contact_follows_the_world_dem():
+    """A vehicle landing on a 2 m block rests on it: the bridge feeds the DEM to JSBSim's ground."""
+    from bridge.world import World
+    from common import geodesy
+    h = np.zeros((401, 401), np.float32)
+    h[220:300, 150:250] = 2.0                                   # north 4.4..6 m, east -1..1 m
+    world = World(h, np.full(h.shape, 128, np.uint8), 0.02, north0_m=0.0, east0_m=-4.0)
+    sc = dataclasses.replace(NOISY, plan=(NOISY.plan[0], dataclasses.replace(NOISY.plan[1], altitude_m=4.0)))
+    sim = Simulation(sc, gcs_url=None, speed=0)
+    v = sim.vehicles[0]
+    v.bridge.world = world
+    sim.run(9.0)
+    a, b = memory_pair("g")
+    from common.mavlink_io import MavEndpoint
+    v.fcu.add_link(MavEndpoint(b, sysid=1, compid=1))
+    g = MavEndpoint(a, sysid=255, compid=190)
+    lat, lon, _ = geodesy.ned_to_geodetic((5.2, 0.0, 0.0), v.home.lat_deg, v.home.lon_deg, v.home.alt_amsl_m)
+    g.send(g.mav.command_long_encode(1, 1, mavutil.mavlink.MAV_CMD_DO_REPOSITION, 0, -1, 0, 0, math.nan, lat, lon,
+                                     v.home.alt_amsl_m + 4.0))
+    sim.run(16.0)
+    g.send(g.mav.command_long_encode(1, 1, mavutil.mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, *[math.nan] * 4))
+    sim.run(30.0)
+    assert not v.fcu.commander.armed
+    assert v.bridge.state.p_ned_m[2] == pytest.approx(-2.12, abs=0.03)

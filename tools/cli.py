@@ -212,6 +212,23 @@ def cmd_autopilot(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- record
+def cmd_record(args) -> int:
+    from tools.record import record
+
+    sc = _load_scenario(args) if args.scenario else None
+    out = Path(args.out)
+    if (out / "mav0").exists():
+        from common.errors import SflyError
+        raise SflyError(f"{out}/mav0 exists: choose another --out or remove it")
+    s = record(out, seed=args.seed if args.seed is not None else 1, duration_s=args.duration,
+               stereo=not args.mono, scenario=sc)
+    print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, survey "
+          f"{s['path_length_m']:.0f} m{'' if s['survey_completed'] else ', cut short'}) in {s['wall_time_s']:.1f} s")
+    print(f"EuRoC data set: {out}")
+    return 0
+
+
 # --------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sfly", description="sfly-hil: hardware-in-the-loop stack for micro helicopters")
@@ -252,6 +269,14 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
     a.add_argument("--state-root", help=f"parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
     a.set_defaults(func=cmd_autopilot)
+
+    r = sub.add_parser("record", help="fly a survey over the world and write a EuRoC data set")
+    r.add_argument("--scenario", help="scenario TOML file (sensors, origin)")
+    r.add_argument("--duration", type=float, help="simulated seconds (default: the whole survey and landing)")
+    r.add_argument("--seed", type=int, help="varies the world and the survey path (default 1)")
+    r.add_argument("--mono", action="store_true", help="only the downward camera cam0")
+    r.add_argument("--out", required=True, help="data-set folder")
+    r.set_defaults(func=cmd_record)
 
     from tools import params_cli
     params_cli.register(sub)

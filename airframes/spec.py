@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.errors import SflyError
+
 GRAVITY_MPS2 = 9.80665  # standard gravity
 
 
@@ -100,6 +102,99 @@ class Battery:
     mass_kg: float = 0.350
 
 
+class CameraSpecError(SflyError):
+    """A camera description that cannot describe a camera (bad size, rate, extrinsics)."""
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """Sensor response. The world's orthophoto is scene radiance expressed as the DN a pixel
+    reads at `reference_exposure_s` and unity gain; the image is
+    black_level + texture * gain * exposure_s / reference_exposure_s (+ noise), clipped to
+    [0, saturation_dn]. Shot noise: the signal above black, in electrons, is Poisson
+    (Gaussian here) with electrons_per_dn / gain electrons per DN."""
+    exposure_s: float = 0.002             # global shutter open time (bright outdoor light)
+    reference_exposure_s: float = 0.002
+    gain: float = 1.0                     # analog gain, linear (MT9V034: 1x..4x)
+    black_level_dn: float = 0.0
+    saturation_dn: float = 255.0          # 8-bit output
+    electrons_per_dn: float = 40.0        # ~10 ke- full well over 255 DN (assumed, MT9V034 class)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera: pinhole + OpenCV radial-tangential distortion, OpenCV camera frame
+    (x right, y down, z out of the lens), mounted at T_body_camera (camera -> body FRD:
+    p_body = R @ p_cam + t; the camera's optical centre is t, in metres from the CG)."""
+    name: str
+    width_px: int
+    height_px: int
+    rate_hz: float
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, float, float, float]                 # OpenCV radtan k1, k2, p1, p2
+    T_body_camera: tuple[tuple[float, float, float, float], ...]   # 4x4, rows
+    time_offset_s: float = 0.0            # camera minus IMU: stamp = true mid-exposure time + offset
+    exposure: Exposure = field(default_factory=Exposure)
+    noise_sigma: float = 1.0              # read noise, DN (1-sigma)
+    motion_blur: bool = False             # average sub-renders across the exposure
+
+    def __post_init__(self):
+        if self.width_px < 2 or self.height_px < 2:
+            raise CameraSpecError(f"camera {self.name}: image {self.width_px}x{self.height_px} px is too small")
+        if not self.rate_hz > 0:
+            raise CameraSpecError(f"camera {self.name}: rate_hz = {self.rate_hz} must be positive")
+        if not (self.fx > 0 and self.fy > 0):
+            raise CameraSpecError(f"camera {self.name}: focal lengths {self.fx}, {self.fy} must be positive")
+        if len(self.dist) != 4:
+            raise CameraSpecError(f"camera {self.name}: dist needs k1, k2, p1, p2, got {len(self.dist)} values")
+        T = self.T_body_camera
+        if len(T) != 4 or any(len(row) != 4 for row in T) or tuple(T[3]) != (0.0, 0.0, 0.0, 1.0):
+            raise CameraSpecError(f"camera {self.name}: T_body_camera must be a 4x4 rigid transform "
+                                  "with last row (0, 0, 0, 1)")
+        R = [row[:3] for row in T[:3]]
+        for i in range(3):
+            for j in range(3):
+                dot = sum(R[k][i] * R[k][j] for k in range(3))
+                if abs(dot - (1.0 if i == j else 0.0)) > 1e-6:
+                    raise CameraSpecError(f"camera {self.name}: T_body_camera's rotation is not orthonormal")
+        det = (R[0][0] * (R[1][1] * R[2][2] - R[1][2] * R[2][1])
+               - R[0][1] * (R[1][0] * R[2][2] - R[1][2] * R[2][0])
+               + R[0][2] * (R[1][0] * R[2][1] - R[1][1] * R[2][0]))
+        if det < 0:
+            raise CameraSpecError(f"camera {self.name}: T_body_camera's rotation is a reflection")
+        if not self.exposure.exposure_s < 1.0 / self.rate_hz:
+            raise CameraSpecError(f"camera {self.name}: exposure {self.exposure.exposure_s} s does not fit "
+                                  f"in a frame period at {self.rate_hz} Hz")
+
+    @property
+    def p_body_m(self) -> tuple[float, float, float]:
+        """Optical centre in the body frame."""
+        return (self.T_body_camera[0][3], self.T_body_camera[1][3], self.T_body_camera[2][3])
+
+
+@dataclass(frozen=True)
+class StereoSpec:
+    """A hardware-synchronised pair; the baseline is the distance between the optical centres."""
+    left: CameraSpec
+    right: CameraSpec
+
+    def __post_init__(self):
+        if self.left.rate_hz != self.right.rate_hz:
+            raise CameraSpecError(f"stereo {self.left.name}/{self.right.name}: rates "
+                                  f"{self.left.rate_hz} and {self.right.rate_hz} Hz differ")
+
+    @property
+    def baseline_m(self) -> float:
+        return math.dist(self.left.p_body_m, self.right.p_body_m)
+
+    @property
+    def rate_hz(self) -> float:
+        return self.left.rate_hz
+
+
 @dataclass(frozen=True)
 class Airframe:
     name: str
@@ -117,6 +212,7 @@ class Airframe:
     gear_height_m: float              # CG height above the ground when landed
     drag_xy_nspm: float               # linear drag, N per m/s (rotor + body)
     drag_z_nspm: float
+    cameras: tuple[CameraSpec, ...] = ()      # cam0 first: the one the visual odometry uses
 
     @property
     def mass_kg(self) -> float:

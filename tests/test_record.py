@@ -43,3 +43,18 @@ def test_evo_reads_the_ground_truth(dataset):
     assert len(traj.timestamps) == len(tum.timestamps) > 700
     assert np.allclose(traj.positions_xyz, tum.positions_xyz)
     assert traj.positions_xyz[-1, 2] < -0.5                     # climbing (NED z up is negative)
+
+
+def test_frames_go_into_the_rerun_recording(dataset):
+    import os
+    import shutil
+    import sys
+    rerun = shutil.which("rerun", path=os.path.dirname(sys.executable))
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    ok = subprocess.run([rerun, "rrd", "verify", str(dataset / "run.rrd")], capture_output=True, text=True,
+                        timeout=120, env=env)
+    assert ok.returncode == 0, ok.stderr
+    listing = subprocess.run([rerun, "rrd", "print", str(dataset / "run.rrd")], capture_output=True, text=True,
+                             timeout=120, env=env).stdout
+    assert "/world/vehicle/cam0 - data columns: [EncodedImage:blob" in listing, listing[-1500:]
+    assert "Pinhole:image_from_camera" in listing

@@ -28,6 +28,47 @@ log = logging.getLogger(__name__)
 
 IMU_RATE_HZ = 200
 GT_RATE_HZ = 200
+RERUN_FRAME_HZ = 5          # frames in run.rrd: every camera at 5 Hz, JPEG, so an hour stays a few hundred MB
+
+
+class FrameRecording:
+    """run.rrd beside the data set: the ground-truth pose and camera frames (JPEG) on sim time."""
+
+    def __init__(self, path: Path, specs: list[CameraSpec]):
+        import rerun as rr
+        self.rr = rr
+        self.rec = rr.RecordingStream("sfly-hil-record")
+        self.rec.save(str(path))
+        self.rec.log("world", rr.ViewCoordinates.FRD, static=True)
+        for spec in specs:
+            K = [[spec.fx, 0, spec.cx], [0, spec.fy, spec.cy], [0, 0, 1]]
+            self.rec.log(f"world/vehicle/{spec.name}", rr.Pinhole(image_from_camera=K,
+                                                                  resolution=[spec.width_px, spec.height_px],
+                                                                  camera_xyz=rr.ViewCoordinates.RDF), static=True)
+            T = np.array(spec.T_body_camera, dtype=float)
+            self.rec.log(f"world/vehicle/{spec.name}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
+                         static=True)
+        self.due = {s.name: Every(RERUN_FRAME_HZ) for s in specs}
+        self.pose_due = Every(50)
+
+    def pose(self, t_us: int, p_ned, q_wxyz) -> None:
+        if self.pose_due.due(t_us):
+            self.rec.set_time("sim_time", duration=t_us * 1e-6)
+            q = q_wxyz
+            self.rec.log("world/vehicle", self.rr.Transform3D(translation=p_ned, quaternion=[q[1], q[2], q[3], q[0]]))
+
+    def frame(self, t_ns: int, name: str, image: np.ndarray) -> None:
+        if self.due[name].due(t_ns // 1000):
+            import cv2
+            ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 85])
+            if ok:
+                self.rec.set_time("sim_time", duration=t_ns * 1e-9)
+                self.rec.log(f"world/vehicle/{name}", self.rr.EncodedImage(contents=jpg.tobytes(),
+                                                                           media_type="image/jpeg"))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
 
 
 def camera_info(spec: CameraSpec) -> CameraInfo:
@@ -72,6 +113,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
     writer = EurocWriter(out, imu=imu_info(af))
     for s in specs:
         writer.add_camera(camera_info(s))
+    rrd = FrameRecording(out / "run.rrd", specs)
     imu_rows, gt_rows = [], []
     frames = 0
     t0 = time.monotonic()
@@ -88,6 +130,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
                 gt_rows.append(GroundTruthSample(t_us * 1000, tuple(st.p_ned_m), tuple(st.q_wxyz), tuple(st.v_ned_mps),
                                                  tuple(v.bridge.imu.bias_gyro_rps), tuple(v.bridge.imu.bias_accel_mps2)))
             R_wb = quat_to_dcm(st.q_wxyz)
+            rrd.pose(t_us, st.p_ned_m, st.q_wxyz)
             for spec, rays, due, T_bc in cams:
                 if due.due(t_us):
                     R_wc = R_wb @ T_bc[:3, :3]
@@ -95,6 +138,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
                     image, _ = renderer.render(R_wc, p_c, rays)
                     t_ns = t_us * 1000 + int(round(spec.time_offset_s * 1e9))
                     writer.write_frame(spec.name, t_ns, image)
+                    rrd.frame(t_ns, spec.name, image)
                     frames += 1
             if len(imu_rows) >= 1000:
                 writer.write_imu(imu_rows)
@@ -108,6 +152,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
         if gt_rows:
             writer.write_groundtruth(gt_rows)
         writer.close()
+        rrd.close()
     wall = time.monotonic() - t0
     length = float(np.sum(np.linalg.norm(np.diff(path.waypoints[:, :3], axis=0), axis=1)))
     return {"sim_time_s": sim.t_us * 1e-6, "wall_time_s": wall, "frames": frames, "cameras": [s.name for s in specs],

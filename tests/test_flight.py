@@ -69,20 +69,9 @@ def test_run_folder_contents(hover_run):
 
 def test_rerun_recording_opens(hover_run):
     """The viewer's own loader (`rerun rrd verify`) accepts the file and it holds every entity."""
-    import os
-    import shutil
-    import subprocess
-    import sys
-
+    from conftest import rerun_verify_and_list
     _, _, out = hover_run
-    rerun = shutil.which("rerun", path=os.path.dirname(sys.executable))
-    assert rerun, "rerun CLI (from rerun-sdk) not found beside the interpreter"
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    ok = subprocess.run([rerun, "rrd", "verify", str(out / "run.rrd")], capture_output=True, text=True,
-                        timeout=120, env=env)
-    assert ok.returncode == 0, ok.stderr
-    listing = subprocess.run([rerun, "rrd", "print", str(out / "run.rrd")], capture_output=True, text=True,
-                             timeout=120, env=env).stdout
+    listing = rerun_verify_and_list(out / "run.rrd")
     for entity in ("/world/vehicle1", "/world/setpoint1", "/vehicle1/motors/m1", "/vehicle1/motors/m6"):
         assert entity in listing, entity
 

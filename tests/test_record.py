@@ -46,15 +46,7 @@ def test_evo_reads_the_ground_truth(dataset):
 
 
 def test_frames_go_into_the_rerun_recording(dataset):
-    import os
-    import shutil
-    import sys
-    rerun = shutil.which("rerun", path=os.path.dirname(sys.executable))
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    ok = subprocess.run([rerun, "rrd", "verify", str(dataset / "run.rrd")], capture_output=True, text=True,
-                        timeout=120, env=env)
-    assert ok.returncode == 0, ok.stderr
-    listing = subprocess.run([rerun, "rrd", "print", str(dataset / "run.rrd")], capture_output=True, text=True,
-                             timeout=120, env=env).stdout
+    from conftest import rerun_verify_and_list
+    listing = rerun_verify_and_list(dataset / "run.rrd")
     assert "/world/vehicle/cam0 - data columns: [EncodedImage:blob" in listing, listing[-1500:]
     assert "Pinhole:image_from_camera" in listing

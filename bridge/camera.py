@@ -8,23 +8,32 @@ cv2.projectPoints has it) and intersected exactly with the bilinear height field
 
 Renderer. The height field is the bilinear surface through the grid's cell centres (the
 World contract); patch (i, j) spans rows i..i+1 and columns j..j+1. A pyramid holds, per
-level l, the maximum over blocks of 2^l x 2^l patches (level 0: the four corners of one
-patch), a flag for blocks that are exactly flat (min == max, so the surface there is the
-plane at that height), and the maximum over each block's 3x3 neighbourhood. Per ray:
-conservative descent of the maximum pyramid (a block is skipped while the ray stays above
-its maximum, the ray is advanced to where it reaches the maximum, then the block is
-split), and inside one patch the exact first root of the quadratic
-z_ray(s) = h_bilinear(s) on the ray parameter. A flat block ends the search by a plane
-intersection, exactly.
+level l >= 1, the maximum and minimum over blocks of 2^l x 2^l patches and the maximum over
+each block's 3x3 neighbourhood (level 0 is one patch: its bounds come from its four
+corners). One ray: conservative descent of the maximum pyramid (a block is skipped while
+the ray stays above its maximum; the ray is advanced to where it reaches the maximum and
+the block is split; after a skip it climbs while it is above the parent's maximum); a block
+with min == max is a plane, hit exactly; where the stretch between reaching a block's
+maximum and its minimum crosses only a few patches, the patches along it are solved in
+turn. In one patch the gap ray - surface is a quadratic in the ray parameter; its first
+root is taken in closed, numerically stable form. No step is approximate: the result is
+the first intersection with the bilinear surface to rounding (a test compares it with
+solving every patch along the ray).
 
-Coherence. All rays of a pinhole camera leave the same point, so the rays of an image
-tile lie within a cone about its mean direction c: |d_i - c| <= a, and the tile's rays at
-parameter s lie in the ball of radius a*s about o + s*c. That ball is clear of the
-terrain while its lowest point is above the 3x3-neighbourhood maximum of the block its
-centre is in, provided the block is at least a*s wide. Marching this "fat ray" gives a
-lower bound on every first hit in the tile; 16 x 16 tiles, then 4 x 4 sub-tiles, then
-single rays continue from the bound. The bound is conservative, so the result is the
-same as marching every ray from the camera: exact, only faster.
+Coherence. All rays of a pinhole camera leave the same point, so the rays of an image tile
+lie within an angle a of its mean direction c. For rays that point down (polar angle at
+most 80 deg) the tile is marched in descent below the camera: where they have descended
+by t, the tile's rays lie in a horizontal disc of radius t * a / cos^2(polar angle) about
+c's point (the ground projection u -> u_h / u_down stretches angles by at most that). The
+disc is clear of the terrain while its height is above the 3x3-neighbourhood maximum of
+the block its centre is in, provided the block is at least as wide as the disc's radius.
+Other tiles use the ball of radius s * a about o + s c, s the ray parameter. Marching
+this "fat ray" through the pyramid gives a lower bound on every first hit in the tile:
+16 x 16 tiles, then 8 x 8, then 4 x 4 where the 8 x 8 bound stopped at an edge. From the
+bound every ray first tries the next three patches (most rays hit there), the others run
+the pyramid descent. The bounds are conservative, so the result is the same as marching
+every ray from the camera, only faster. The rays of an 8 x 8 tile go through each stage
+together, so the CPU overlaps independent rays instead of waiting on one ray's chain.
 
 Depth is the hit's distance along the camera z axis (what a depth camera reports), +inf
 where the ray leaves the world (off the grid, or into the sky); such pixels read
@@ -33,8 +42,8 @@ where the ray leaves the world (off the grid, or into the sky); such pixels read
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numba
@@ -66,7 +75,7 @@ class PinholeRadtan:
         self._rays: np.ndarray | None = None
 
     @classmethod
-    def from_spec(cls, spec: CameraSpec) -> "PinholeRadtan":
+    def from_spec(cls, spec: CameraSpec) -> PinholeRadtan:
         return cls(spec.width_px, spec.height_px, spec.fx, spec.fy, spec.cx, spec.cy, spec.dist)
 
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
@@ -99,7 +108,8 @@ class PinholeRadtan:
 
     def unproject_rays(self, pixels=None) -> np.ndarray:
         """Unit rays in the camera frame through pixels (N, 2) -> (N, 3); without pixels, the
-        (H, W, 3) float32 table of rays through every pixel centre (computed once)."""
+        (H, W, 3) float32 table of rays through every pixel centre (computed once, shared:
+        do not write to it)."""
         if pixels is not None:
             xy = self.undistort_pixels(pixels)
             r = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
@@ -107,12 +117,11 @@ class PinholeRadtan:
         if self._rays is None:
             v, u = np.mgrid[0:self.height, 0:self.width]
             px = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
-            rays = self.unproject_rays(px).reshape(self.height, self.width, 3).astype(np.float32)
-            rays.setflags(write=False)
-            self._rays = rays
+            self._rays = self.unproject_rays(px).reshape(self.height, self.width, 3).astype(np.float32)
         return self._rays
 
     def ray_table(self) -> np.ndarray:
+        """The (H, W, 3) float32 ray table the renderer takes."""
         return self.unproject_rays()
 
     def fov_deg(self) -> tuple[float, float, float]:
@@ -126,12 +135,17 @@ class PinholeRadtan:
 
 # --------------------------------------------------------------------------- numba kernels
 
+_FASTMATH = {"contract", "arcp", "nsz"}   # FMA and reciprocals; never assumes away inf or NaN
 _NUDGE = 1e-7        # grid cells: the point used to pick the block a ray is in, ahead of it
 _MAX_STEPS = 1 << 16     # a grazing ray across the whole grid takes ~2e4
-_WALK_PATCHES = 6.0      # solve patch by patch when the stretch to search crosses fewer boundaries
+_FAST_PATCHES = 3        # patches tried along each ray before the pyramid march
+_EDGE = 1e-9             # grid cells: a root this close to a patch's edge is in the patch
+_DISC_MAX_RAD = math.radians(80.0)   # tiles with rays steeper than this bound by descent
+_WALK_PATCHES = 6.0
+_REFINE_GAP_M = 0.2       # a 4 x 4 cone stopped this far above the ground is split into 2 x 2      # solve patch by patch when the stretch to search crosses fewer boundaries
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _slab(X0, Y0, dX, dY, P, Q):
     """Ray parameter interval [s_in, s_out] inside the grid footprint [0, P] x [0, Q]."""
     s_in = 0.0
@@ -153,7 +167,7 @@ def _slab(X0, Y0, dX, dY, P, Q):
     return s_in, s_out
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _below_plane(Z0, rate, s, h):
     """First s' >= s where Z0 - s' * rate <= h (inf if never)."""
     if Z0 - s * rate <= h:
@@ -163,7 +177,7 @@ def _below_plane(Z0, rate, s, h):
     return np.inf
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _exit(X0, Y0, dX, dY, iX, iY, bi, bj, lvl, P, Q):
     """Ray parameter where the ray leaves block (bi, bj) of level lvl."""
     sx = np.inf
@@ -179,13 +193,18 @@ def _exit(X0, Y0, dX, dY, iX, iY, bi, bj, lvl, P, Q):
     return min(sx, sy)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _patch_hit(X0, Y0, Z0, dX, dY, dD, s, se, bi, bj, H):
-    """First s' in [s, se] where the ray meets the bilinear patch (bi, bj), or -1."""
-    h00 = np.float64(H[bi, bj])
-    h10 = np.float64(H[bi + 1, bj])
-    h01 = np.float64(H[bi, bj + 1])
-    h11 = np.float64(H[bi + 1, bj + 1])
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _corners(H, i, j):
+    return (np.float64(H[i, j]), np.float64(H[i + 1, j]), np.float64(H[i, j + 1]),
+            np.float64(H[i + 1, j + 1]))
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _patch_root(X0, Y0, Z0, dX, dY, dD, s, bi, bj, h00, h10, h01, h11):
+    """Smallest t >= 0 where the ray from s meets the bilinear surface of patch (bi, bj)
+    (corner heights h00 at (bi, bj), h10 at (bi + 1, bj), ...) continued beyond the patch,
+    inf if never. Along the ray the gap ray - surface is f(t) = A t^2 + B t + C with
+    f(0) = C; the root is taken in its numerically stable form."""
     u = X0 + s * dX - bi
     v = Y0 + s * dY - bj
     b = h10 - h00
@@ -193,39 +212,21 @@ def _patch_hit(X0, Y0, Z0, dX, dY, dD, s, se, bi, bj, H):
     d = h00 - h10 - h01 + h11
     C = (Z0 - s * dD) - (h00 + b * u + c * v + d * u * v)
     if C <= 0.0:
-        return s
+        return 0.0             # on or under the surface already
     B = -dD - (b * dX + c * dY + d * (u * dY + v * dX))
     A = -d * dX * dY
-    T = se - s
-    hi = T
-    if (A * T + B) * T + C > 0.0:
-        # no sign change over the patch: a root needs a dip (A > 0) below zero inside
-        if A <= 0.0:
-            return -1.0
-        tv = -B / (2.0 * A)
-        if tv <= 0.0 or tv >= T or (A * tv + B) * tv + C > 0.0:
-            return -1.0
-        hi = tv
-    # f(0) = C > 0 >= f(hi): the smallest root in (0, hi]
-    if A == 0.0:
-        t = -C / B
-    else:
-        disc = max(B * B - 4.0 * A * C, 0.0)
-        q = -0.5 * (B + math.copysign(math.sqrt(disc), B))
-        r1 = q / A
-        r2 = C / q if q != 0.0 else np.inf
-        t = np.inf
-        if r1 >= -1e-12 * T and r1 < t:
-            t = r1
-        if r2 >= -1e-12 * T and r2 < t:
-            t = r2
-        if t > hi:
-            t = hi
-    return s + min(max(t, 0.0), hi)
+    disc = B * B - 4.0 * A * C
+    if disc < 0.0:
+        return np.inf
+    if B < 0.0:
+        return 2.0 * C / (math.sqrt(disc) - B)      # the smaller positive root (or the linear one)
+    if A < 0.0:
+        return (B + math.sqrt(disc)) / (-2.0 * A)  # moving away, but the surface curves down onto the ray
+    return np.inf
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, s, s_end, P, Q, H, Mx):
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, s, s_end, P, Q, H):
     """Patch by patch (level 0, Amanatides-Woo stepping) from s to s_end: the first hit,
     or -1. A patch is solved only where the ray gets below the patch's maximum."""
     i = min(max(int(X0 + s * dX + nX), 0), P - 1)
@@ -245,10 +246,11 @@ def _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, s, s_end, P, Q, H, Mx):
     for _ in range(_MAX_STEPS):
         se = min(tx, ty, s_end)
         low = Z0 - (se if dD > 0.0 else s) * dD
-        if low <= Mx[i * Q + j]:
-            t = _patch_hit(X0, Y0, Z0, dX, dY, dD, s, se, i, j, H)
-            if t >= 0.0:
-                return t
+        h00, h10, h01, h11 = _corners(H, i, j)
+        if low <= max(max(h00, h10), max(h01, h11)):
+            t = _patch_root(X0, Y0, Z0, dX, dY, dD, s, i, j, h00, h10, h01, h11)
+            if t <= se - s:
+                return s + t
         if se >= s_end:
             return -1.0
         if tx < ty:
@@ -266,25 +268,71 @@ def _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, s, s_end, P, Q, H, Mx):
     return -1.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols, gmax):
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _first_patches(X0, Y0, Z0, dX, dY, dD, s, P, Q, H):
+    """The hit in the first few patches the ray is over from s on, if it is there; else
+    -(where to go on from): the ray is clear of the terrain up to there."""
+    if not s < np.inf:
+        return -s
+    nX = _NUDGE if dX > 0.0 else -_NUDGE
+    nY = _NUDGE if dY > 0.0 else -_NUDGE
+    for _ in range(_FAST_PATCHES):
+        Xn = X0 + s * dX + nX
+        Yn = Y0 + s * dY + nY
+        if not (0.0 <= Xn <= P and 0.0 <= Yn <= Q):
+            return -s
+        i = min(int(Xn), P - 1)
+        j = min(int(Yn), Q - 1)
+        sx = ((i + 1 if dX > 0.0 else i) - X0) / dX if dX != 0.0 else np.inf
+        sy = ((j + 1 if dY > 0.0 else j) - Y0) / dY if dY != 0.0 else np.inf
+        se = min(sx, sy)
+        h00, h10, h01, h11 = _corners(H, i, j)
+        if Z0 - (se if dD > 0.0 else s) * dD <= max(max(h00, h10), max(h01, h11)):
+            t = _patch_root(X0, Y0, Z0, dX, dY, dD, s, i, j, h00, h10, h01, h11)
+            if t <= se - s:
+                return s + t   # the ray is over this patch from s until it meets it
+        s = se
+    return -s
+    nX = _NUDGE if dX > 0.0 else -_NUDGE
+    nY = _NUDGE if dY > 0.0 else -_NUDGE
+    for _ in range(_FAST_PATCHES):
+        Xn = X0 + s * dX + nX
+        Yn = Y0 + s * dY + nY
+        if not (0.0 <= Xn <= P and 0.0 <= Yn <= Q):
+            return -s
+        i = min(int(Xn), P - 1)
+        j = min(int(Yn), Q - 1)
+        h00, h10, h01, h11 = _corners(H, i, j)
+        t = s + _patch_root(X0, Y0, Z0, dX, dY, dD, s, i, j, h00, h10, h01, h11)
+        X = X0 + t * dX
+        Y = Y0 + t * dY
+        if i - _EDGE <= X <= i + 1 + _EDGE and j - _EDGE <= Y <= j + 1 + _EDGE:
+            return t           # the ray is over this patch from s until it meets it
+        sx = ((i + 1 if dX > 0.0 else i) - X0) / dX if dX != 0.0 else np.inf
+        sy = ((j + 1 if dY > 0.0 else j) - Y0) / dY if dY != 0.0 else np.inf
+        s = min(sx, sy)
+    return -s
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols, gmax, inside):
     """First hit parameter of one ray from s on (inf if it leaves the world).
 
     Descends the maximum pyramid; in a block the ray gets below the maximum of, the hit is
     at the latest where the ray gets below the block's minimum, so when that stretch is a
     few patches long (or at level 0) the patches along it are solved in turn."""
-    s_in, s_out = _slab(X0, Y0, dX, dY, P, Q)
-    s = max(s, s_in, _below_plane(Z0, dD, s, gmax))
-    if not s < s_out:
-        return np.inf
+    s_out = np.inf             # block exits never pass the grid's edge: no need to clip
+    if not inside:
+        s_in, s_out = _slab(X0, Y0, dX, dY, P, Q)
+        s = max(s, s_in, _below_plane(Z0, dD, s, gmax))
+        if not s < s_out:
+            return np.inf
     iX = 1.0 / dX if dX != 0.0 else 0.0
     iY = 1.0 / dY if dY != 0.0 else 0.0
     nX = _NUDGE if dX > 0.0 else (-_NUDGE if dX < 0.0 else 0.0)
     nY = _NUDGE if dY > 0.0 else (-_NUDGE if dY < 0.0 else 0.0)
     span = abs(dX) + abs(dY)           # patch boundaries crossed per unit s, at most
-    up = False
-    pbi = -1
-    pbj = -1
+    climb = True
     for _ in range(_MAX_STEPS):
         Xn = X0 + s * dX + nX
         Yn = Y0 + s * dY + nY
@@ -292,27 +340,31 @@ def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols,
             return np.inf          # leaving the grid across its edge
         bi = min(int(Xn), P - 1) >> lvl
         bj = min(int(Yn), Q - 1) >> lvl
-        if up:
-            # went into a new block: climb while it is also in a new parent block
-            while lvl < top and ((bi >> 1) != (pbi >> 1) or (bj >> 1) != (pbj >> 1)):
+        if climb:
+            # climb while the ray is above the parent block's maximum where it is now
+            z = Z0 - s * dD
+            while lvl < top and Mx[off[lvl + 1] + (bi >> 1) * ncols[lvl + 1] + (bj >> 1)] < z:
                 lvl += 1
                 bi >>= 1
                 bj >>= 1
-                pbi >>= 1
-                pbj >>= 1
-            up = False
+            climb = False
         se = min(_exit(X0, Y0, dX, dY, iX, iY, bi, bj, lvl, P, Q), s_out)
-        k = off[lvl] + bi * ncols[lvl] + bj
-        mx = np.float64(Mx[k])
+        if lvl == 0:
+            h00, h10, h01, h11 = _corners(H, bi, bj)
+            mx = max(max(h00, h10), max(h01, h11))
+            mn = min(min(h00, h10), min(h01, h11))
+        else:
+            k = off[lvl] + bi * ncols[lvl] + bj
+            mx = np.float64(Mx[k])
+            mn = np.float64(Mn[k])
         sr = _below_plane(Z0, dD, s, mx)
         if sr < se:
-            mn = np.float64(Mn[k])
             if mn == mx:
                 return sr          # flat block: the plane at that height
             s_mn = _below_plane(Z0, dD, sr, mn)
             s_end = min(s_mn, se)
             if lvl == 0 or (s_end - sr) * span <= _WALK_PATCHES:
-                t = _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, sr, s_end, P, Q, H, Mx)
+                t = _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, sr, s_end, P, Q, H)
                 if t >= 0.0:
                     return t
                 if s_mn < se:
@@ -324,23 +376,22 @@ def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols,
         s = se
         if s >= s_out:
             return np.inf
-        up = True
-        pbi = bi
-        pbj = bj
+        climb = True
     return np.inf
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, off, ncols, gmax):
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, Mn, off, ncols, gmax):
     """Lower bound on the first hit of every ray in a cone: the ball of radius rho * s
     (grid cells) about X0 + s * (dX, dY), whose lowest point is at Z0 - s * rate, is clear
-    of the terrain up to the returned s. Returns (s, level to continue at)."""
+    of the terrain up to the returned s. Returns (s, level to continue at, how far the
+    neighbourhood maximum that stopped it is above the block's minimum: large at edges)."""
     s = max(s, _below_plane(Z0, rate, s, gmax))
     if s == np.inf:
-        return s, top
+        return s, top, 0.0
     s_in, s_out = _slab(X0, Y0, dX, dY, P, Q)
     if s < s_in or not s < s_out:
-        return s, top              # the centre is off the grid: stop at the global bound
+        return s, top, 0.0         # the centre is off the grid: stop at the global bound
     iX = 1.0 / dX if dX != 0.0 else 0.0
     iY = 1.0 / dY if dY != 0.0 else 0.0
     nX = _NUDGE if dX > 0.0 else (-_NUDGE if dX < 0.0 else 0.0)
@@ -349,124 +400,188 @@ def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, off, ncols
         Xn = X0 + s * dX + nX
         Yn = Y0 + s * dY + nY
         if not (0.0 <= Xn <= P and 0.0 <= Yn <= Q):
-            return s, lvl          # the centre leaves the grid
+            return s, lvl, 0.0     # the centre leaves the grid
         bi = min(int(Xn), P - 1) >> lvl
         bj = min(int(Yn), Q - 1) >> lvl
         se = min(_exit(X0, Y0, dX, dY, iX, iY, bi, bj, lvl, P, Q), s_out)
         if lvl < top and (1 << lvl) < rho * se:
             lvl += 1               # the ball outgrows the block's neighbourhood
             continue
-        nb = np.float64(Nb[off[lvl] + bi * ncols[lvl] + bj])
+        k = off[lvl] + bi * ncols[lvl] + bj
+        nb = np.float64(Nb[k])
         sr = _below_plane(Z0, rate, s, nb)
         if sr >= se:
             s = se
             if s >= s_out:
-                return s, lvl
+                return s, lvl, 0.0
             if lvl < top:
                 lvl += 1
             continue
         s = sr
-        if lvl == 0 or (1 << (lvl - 1)) < rho * se:
-            return s, lvl
+        if lvl == 1 or (1 << (lvl - 1)) < rho * se:
+            return s, lvl, nb - np.float64(Mn[k])
         lvl -= 1
-    return s, lvl
+    return s, lvl, 0.0
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _render(X0, Y0, Z0, R, inv_m, rays, c1, c2, T1, T2, P, Q, H, tex, Mx, Nb, Mn, off, ncols, top,
-            gmax, background, out_img, out_depth):
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, s, lvl, top, P, Q, Nb, Mn, off, ncols, gmax):
+    """Lower bound for the rays of one tile: a descent below the camera (disc mode) or a
+    ray parameter (ball mode), and the pyramid level to continue at."""
+    a = cone[0]
+    b = cone[1]
+    c = cone[2]
+    al = cone[3]
+    dn = R[0, 0] * a + R[0, 1] * b + R[0, 2] * c
+    de = R[1, 0] * a + R[1, 1] * b + R[1, 2] * c
+    dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
+    if disc:
+        # the tile's rays, where they have descended by t below the camera, lie in a disc
+        # of radius t * delta about the centre ray's point: the ground projection
+        # u -> u_h / u_down stretches angles by at most 1 / cos^2 of the polar angle,
+        # here at most acos(dd) + al
+        cm = dd * cone[4] - math.sqrt(max(1.0 - dd * dd, 0.0)) * cone[5]
+        delta = al / (cm * cm)
+        k = inv_m / dd
+        return _march_cone(X0, Y0, Z0, dn * k, de * k, 1.0, delta * inv_m, s, lvl, top, P, Q, Nb, Mn, off,
+                           ncols, gmax)
+    # the rays at parameter s lie in the ball of radius s * al about the centre ray's point
+    return _march_cone(X0, Y0, Z0, dn * inv_m, de * inv_m, dd + al, al * inv_m, s, lvl, top, P, Q, Nb,
+                       Mn, off, ncols, gmax)
+
+
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+def _render(X0, Y0, Z0, R, inv_m, rays, c1, c2, c3, T1, T2, T3, P, Q, H, tex, Mx, Nb, Mn, off, ncols,
+            top, gmax, background, order, out_img, out_depth):
     h = rays.shape[0]
     w = rays.shape[1]
     nty = c1.shape[0]
     ntx = c1.shape[1]
     per = T1 // T2
-    for ty in prange(nty):
+    per3 = T2 // T3
+    inside = 0.0 <= X0 <= P and 0.0 <= Y0 <= Q
+    cos_disc = math.cos(_DISC_MAX_RAD)
+    n_lane = T2 * T2
+    for it in prange(nty):
+        ty = order[it]
+        # per-lane scratch for one sub-tile: the passes over its rays are independent of
+        # each other, so the CPU overlaps rays instead of waiting on one ray's chain
+        LV = np.empty(n_lane, np.int64)
+        LU = np.empty(n_lane, np.int64)
+        LL = np.empty(n_lane, np.int64)
+        DX = np.empty(n_lane)
+        DY = np.empty(n_lane)
+        DD = np.empty(n_lane)
+        CZ = np.empty(n_lane)
+        S = np.empty(n_lane)
         for tx in range(ntx):
-            a = c1[ty, tx, 0]
-            b = c1[ty, tx, 1]
-            c = c1[ty, tx, 2]
-            dn = R[0, 0] * a + R[0, 1] * b + R[0, 2] * c
-            de = R[1, 0] * a + R[1, 1] * b + R[1, 2] * c
-            dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
-            al = c1[ty, tx, 3]
-            s1, l1 = _march_cone(X0, Y0, Z0, dn * inv_m, de * inv_m, dd + al, al * inv_m, 0.0, top, top,
-                                 P, Q, Nb, off, ncols, gmax)
+            cone = c1[ty, tx]
+            dd = R[2, 0] * cone[0] + R[2, 1] * cone[1] + R[2, 2] * cone[2]
+            disc = dd * cone[4] - math.sqrt(max(1.0 - dd * dd, 0.0)) * cone[5] > cos_disc
+            s1, l1, _g = _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, 0.0, top, top, P, Q, Nb, Mn, off, ncols,
+                                     gmax)
             for sty in range(ty * per, min((ty + 1) * per, c2.shape[0])):
                 for stx in range(tx * per, min((tx + 1) * per, c2.shape[1])):
-                    a = c2[sty, stx, 0]
-                    b = c2[sty, stx, 1]
-                    c = c2[sty, stx, 2]
-                    dn = R[0, 0] * a + R[0, 1] * b + R[0, 2] * c
-                    de = R[1, 0] * a + R[1, 1] * b + R[1, 2] * c
-                    dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
-                    al = c2[sty, stx, 3]
-                    s2, l2 = _march_cone(X0, Y0, Z0, dn * inv_m, de * inv_m, dd + al, al * inv_m, s1, l1,
-                                         top, P, Q, Nb, off, ncols, gmax)
-                    for v in range(sty * T2, min((sty + 1) * T2, h)):
-                        for u in range(stx * T2, min((stx + 1) * T2, w)):
-                            a = np.float64(rays[v, u, 0])
-                            b = np.float64(rays[v, u, 1])
-                            c = np.float64(rays[v, u, 2])
-                            dn = R[0, 0] * a + R[0, 1] * b + R[0, 2] * c
-                            de = R[1, 0] * a + R[1, 1] * b + R[1, 2] * c
-                            dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
-                            dX = dn * inv_m
-                            dY = de * inv_m
-                            s = _march_ray(X0, Y0, Z0, dX, dY, dd, s2, l2, top, P, Q, H, Mx, Mn, off,
-                                           ncols, gmax)
-                            if s == np.inf:
-                                out_img[v, u] = background
-                                out_depth[v, u] = np.inf
-                                continue
-                            out_depth[v, u] = s * c
-                            X = X0 + s * dX
-                            Y = Y0 + s * dY
-                            i = min(max(int(math.floor(X)), 0), P - 1)
-                            j = min(max(int(math.floor(Y)), 0), Q - 1)
-                            fu = min(max(X - i, 0.0), 1.0)
-                            fv = min(max(Y - j, 0.0), 1.0)
-                            out_img[v, u] = ((1.0 - fu) * ((1.0 - fv) * tex[i, j] + fv * tex[i, j + 1])
-                                             + fu * ((1.0 - fv) * tex[i + 1, j] + fv * tex[i + 1, j + 1]))
+                    s2, l2, gap = _cone_bound(c2[sty, stx], R, X0, Y0, Z0, inv_m, disc, s1, l1, top, P, Q, Nb, Mn,
+                                              off, ncols, gmax)
+                    refine = gap > _REFINE_GAP_M
+                    # pass 1: directions and start parameters (from 2 x 2 cones at edges)
+                    n = 0
+                    for qy in range(sty * per3, min((sty + 1) * per3, c3.shape[0])):
+                        for qx in range(stx * per3, min((stx + 1) * per3, c3.shape[1])):
+                            s3, l3 = s2, l2
+                            if refine:
+                                s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
+                                                         Q, Nb, Mn, off, ncols, gmax)
+                            for v in range(qy * T3, min((qy + 1) * T3, h)):
+                                for u in range(qx * T3, min((qx + 1) * T3, w)):
+                                    a = np.float64(rays[v, u, 0])
+                                    b = np.float64(rays[v, u, 1])
+                                    c = np.float64(rays[v, u, 2])
+                                    dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
+                                    LV[n] = v
+                                    LU[n] = u
+                                    LL[n] = l3
+                                    DX[n] = (R[0, 0] * a + R[0, 1] * b + R[0, 2] * c) * inv_m
+                                    DY[n] = (R[1, 0] * a + R[1, 1] * b + R[1, 2] * c) * inv_m
+                                    DD[n] = dd
+                                    CZ[n] = c
+                                    S[n] = s3 / dd if disc else s3
+                                    n += 1
+                    # pass 2: the patch under the start point (most rays hit there)
+                    for k in range(n):
+                        S[k] = _first_patches(X0, Y0, Z0, DX[k], DY[k], DD[k], S[k], P, Q, H)
+                    # pass 3: the others march on
+                    for k in range(n):
+                        sk = S[k]
+                        if sk < 0.0:
+                            S[k] = _march_ray(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, LL[k], top, P, Q, H, Mx, Mn,
+                                              off, ncols, gmax, inside)
+                    # pass 4: depth and texture
+                    for k in range(n):
+                        sk = S[k]
+                        v = LV[k]
+                        u = LU[k]
+                        if sk == np.inf:
+                            out_img[v, u] = background
+                            out_depth[v, u] = np.inf
+                            continue
+                        out_depth[v, u] = sk * CZ[k]
+                        X = X0 + sk * DX[k]
+                        Y = Y0 + sk * DY[k]
+                        i = min(max(int(X), 0), P - 1)
+                        j = min(max(int(Y), 0), Q - 1)
+                        fu = min(max(X - i, 0.0), 1.0)
+                        fv = min(max(Y - j, 0.0), 1.0)
+                        out_img[v, u] = ((1.0 - fu) * ((1.0 - fv) * tex[i, j] + fv * tex[i, j + 1])
+                                         + fu * ((1.0 - fv) * tex[i + 1, j] + fv * tex[i + 1, j + 1]))
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
 def _cones(rays, T):
-    """Per T x T tile: mean ray direction c and max |d - c| (with a margin), camera frame."""
+    """Per T x T tile: unit mean direction c and the largest angle between c and a ray of
+    the tile (with a margin), camera frame."""
     h = rays.shape[0]
     w = rays.shape[1]
     nty = (h + T - 1) // T
     ntx = (w + T - 1) // T
-    out = np.empty((nty, ntx, 4))
+    out = np.empty((nty, ntx, 6))
     for ty in prange(nty):
         for tx in range(ntx):
             sx = 0.0
             sy = 0.0
             sz = 0.0
-            n = 0
             for v in range(ty * T, min((ty + 1) * T, h)):
                 for u in range(tx * T, min((tx + 1) * T, w)):
                     sx += rays[v, u, 0]
                     sy += rays[v, u, 1]
                     sz += rays[v, u, 2]
-                    n += 1
+            n = math.sqrt(sx * sx + sy * sy + sz * sz)
             sx /= n
             sy /= n
             sz /= n
-            r = 0.0
+            a = 0.0
             for v in range(ty * T, min((ty + 1) * T, h)):
                 for u in range(tx * T, min((tx + 1) * T, w)):
-                    ex = rays[v, u, 0] - sx
-                    ey = rays[v, u, 1] - sy
-                    ez = rays[v, u, 2] - sz
-                    r = max(r, math.sqrt(ex * ex + ey * ey + ez * ez))
+                    x = np.float64(rays[v, u, 0])
+                    y = np.float64(rays[v, u, 1])
+                    z = np.float64(rays[v, u, 2])
+                    k = 1.0 / math.sqrt(x * x + y * y + z * z)
+                    ex = x * k - sx
+                    ey = y * k - sy
+                    ez = z * k - sz
+                    a = max(a, 2.0 * math.asin(min(0.5 * math.sqrt(ex * ex + ey * ey + ez * ez), 1.0)))
             out[ty, tx, 0] = sx
             out[ty, tx, 1] = sy
             out[ty, tx, 2] = sz
-            out[ty, tx, 3] = r * (1.0 + 1e-6) + 1e-9
+            a = a * (1.0 + 1e-6) + 1e-6
+            out[ty, tx, 3] = a
+            out[ty, tx, 4] = math.cos(a)
+            out[ty, tx, 5] = math.sin(a)
     return out
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
 def _expose(radiance, normal, scale, black, read_var, shot_k, sat, out):
     h, w = radiance.shape
     for v in prange(h):
@@ -484,12 +599,13 @@ def _expose(radiance, normal, scale, black, read_var, shot_k, sat, out):
 class HeightFieldRenderer:
     """Exact ray casting of a World's bilinear height field; one per world, shared by cameras."""
 
-    def __init__(self, world: World, background_dn: float = 0.0, tile: int = 16, subtile: int = 4):
-        if tile % subtile:
-            raise CameraError(f"renderer: tile {tile} px is not a multiple of the sub-tile {subtile} px")
+    def __init__(self, world: World, background_dn: float = 0.0, tile: int = 16, subtile: int = 8,
+                 quad: int = 4):
+        if tile % subtile or subtile % quad:
+            raise CameraError(f"renderer: tiles of {tile}, {subtile} and {quad} px do not nest")
         self.world = world
         self.background_dn = float(background_dn)
-        self.tile, self.subtile = int(tile), int(subtile)
+        self.tile, self.subtile, self.quad = int(tile), int(subtile), int(quad)
         self._H = np.ascontiguousarray(world.height_m, dtype=np.float32)
         self._tex = np.ascontiguousarray(world.texture, dtype=np.uint8)
         self._build_pyramid()
@@ -500,7 +616,7 @@ class HeightFieldRenderer:
         mx = np.maximum(np.maximum(h[:-1, :-1], h[1:, :-1]), np.maximum(h[:-1, 1:], h[1:, 1:]))
         mn = np.minimum(np.minimum(h[:-1, :-1], h[1:, :-1]), np.minimum(h[:-1, 1:], h[1:, 1:]))
         mxs, mns = [mx], [mn]
-        while max(mx.shape) > 1:
+        while max(mx.shape) > 1 or len(mxs) < 2:
             r, c = mx.shape
             pr, pc = r % 2, c % 2
             mx = np.pad(mx, ((0, pr), (0, pc)), constant_values=-np.inf)
@@ -509,8 +625,11 @@ class HeightFieldRenderer:
             mn = np.minimum(np.minimum(mn[0::2, 0::2], mn[1::2, 0::2]), np.minimum(mn[0::2, 1::2], mn[1::2, 1::2]))
             mxs.append(mx)
             mns.append(mn)
+        # level 0 (one patch) is not stored: its bounds come from the four corner heights,
+        # which the patch solve loads anyway; that keeps the memory touched per frame small
+        mxs[0] = mns[0] = np.zeros((0, 0), np.float32)
         kernel = np.ones((3, 3), np.uint8)
-        nbs = [cv2.dilate(m, kernel, borderType=cv2.BORDER_REPLICATE) for m in mxs]
+        nbs = [cv2.dilate(m, kernel, borderType=cv2.BORDER_REPLICATE) if m.size else m for m in mxs]
         sizes = [m.size for m in mxs]
         self._off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self._ncols = np.array([m.shape[1] for m in mxs], dtype=np.int64)
@@ -525,13 +644,13 @@ class HeightFieldRenderer:
         key = id(rays)
         hit = self._cone_cache.get(key)
         if hit is not None and hit[0] is rays:
-            return hit[1], hit[2]
+            return hit[1:]
         r = np.ascontiguousarray(rays, dtype=np.float32)
-        c1, c2 = _cones(r, self.tile), _cones(r, self.subtile)
+        cones = (_cones(r, self.tile), _cones(r, self.subtile), _cones(r, self.quad))
         if len(self._cone_cache) > 16:
             self._cone_cache.clear()
-        self._cone_cache[key] = (rays, c1, c2)
-        return c1, c2
+        self._cone_cache[key] = (rays,) + cones
+        return cones
 
     def render_radiance(self, R_world_cam, p_cam_ned, rays) -> tuple[np.ndarray, np.ndarray]:
         """(radiance float32 (H, W) in texture DN, depth_m float32 (H, W), +inf for no hit)."""
@@ -541,7 +660,7 @@ class HeightFieldRenderer:
         p = np.asarray(p_cam_ned, dtype=np.float64).reshape(3)
         if rays.ndim != 3 or rays.shape[2] != 3 or rays.dtype != np.float32:
             raise CameraError(f"renderer: rays must be an (H, W, 3) float32 table, got {rays.shape} {rays.dtype}")
-        c1, c2 = self._tile_cones(rays)
+        c1, c2, c3 = self._tile_cones(rays)
         w = self.world
         inv_m = 1.0 / w.m_per_px
         X0 = (p[0] - w.north0_m) * inv_m
@@ -549,9 +668,13 @@ class HeightFieldRenderer:
         img = np.empty(rays.shape[:2], np.float32)
         depth = np.empty(rays.shape[:2], np.float32)
         P, Q = self._H.shape[0] - 1, self._H.shape[1] - 1
-        _render(X0, Y0, -p[2], R, inv_m, rays, c1, c2, self.tile, self.subtile, P, Q, self._H, self._tex,
-                self._Mx, self._Nb, self._Mn, self._off, self._ncols, self._top, self._gmax,
-                self.background_dn, img, depth)
+        # tile rows dealt to the threads in turn (the pool splits the range into equal
+        # blocks): cost varies with the view, the sky is cheap, the near ground is not
+        k = numba.get_num_threads()
+        order = np.concatenate([np.arange(j, c1.shape[0], k) for j in range(k)]).astype(np.int64)
+        _render(X0, Y0, -p[2], R, inv_m, rays, c1, c2, c3, self.tile, self.subtile, self.quad, P, Q,
+                self._H, self._tex, self._Mx, self._Nb, self._Mn, self._off, self._ncols, self._top,
+                self._gmax, self.background_dn, order, img, depth)
         return img, depth
 
     def render(self, R_world_cam, p_cam_ned, rays) -> tuple[np.ndarray, np.ndarray]:
@@ -559,3 +682,117 @@ class HeightFieldRenderer:
         depth_m float32 (H, W))."""
         img, depth = self.render_radiance(R_world_cam, p_cam_ned, rays)
         return cv2.convertScaleAbs(img), depth       # rounds and saturates to 0..255
+
+
+# --------------------------------------------------------------------------- sensor
+
+@dataclass
+class Frame:
+    """One image. t_ns is simulation time in ns of the exposure mid-point as the camera
+    stamps it (true time + the camera-IMU offset); pose is the ground truth at the true
+    mid-point: (R_world_cam, p_cam_ned)."""
+    t_ns: int
+    camera: str
+    image: np.ndarray                     # (H, W) uint8
+    depth_m: np.ndarray | None            # (H, W) float32, along the camera z axis; inf: no hit
+    pose: tuple[np.ndarray, np.ndarray]
+
+
+def _body_pose(state) -> tuple[np.ndarray, np.ndarray]:
+    """(q_wxyz, p_ned_m) from an FdmState-like object or a (q, p) pair."""
+    if hasattr(state, "q_wxyz"):
+        return np.asarray(state.q_wxyz, dtype=float), np.asarray(state.p_ned_m, dtype=float)
+    q, p = state
+    return np.asarray(q, dtype=float), np.asarray(p, dtype=float)
+
+
+class CameraModel:
+    """A CameraSpec on a vehicle: renders through the shared renderer and applies the
+    sensor: exposure and gain, saturation, read and shot noise (seeded), optional motion
+    blur (the mean of `blur_samples` renders spread over the exposure)."""
+
+    def __init__(self, spec: CameraSpec, renderer: HeightFieldRenderer,
+                 rng: np.random.Generator | int | None = None, noise: bool = True,
+                 with_depth: bool = True, blur_samples: int = 5):
+        if blur_samples < 1 or blur_samples % 2 == 0:
+            raise CameraError(f"camera {spec.name}: blur_samples = {blur_samples} must be odd and >= 1 "
+                              "(the middle one is at the stamped time)")
+        self.spec = spec
+        self.renderer = renderer
+        self.model = PinholeRadtan.from_spec(spec)
+        self.rays = self.model.ray_table()
+        T = np.array(spec.T_body_camera, dtype=float)
+        self.R_body_cam = T[:3, :3]
+        self.t_body_cam = T[:3, 3]
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.noise = noise
+        self.with_depth = with_depth
+        self.blur_samples = blur_samples if spec.motion_blur else 1
+        self._empty = np.zeros((0, 0), np.float32)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.spec.rate_hz
+
+    def camera_pose(self, q_wxyz, p_ned_m) -> tuple[np.ndarray, np.ndarray]:
+        """(R_world_cam, p_cam_ned) from the body's attitude and CG position."""
+        R_wb = quat_to_dcm(np.asarray(q_wxyz, dtype=float))
+        return R_wb @ self.R_body_cam, np.asarray(p_ned_m, dtype=float) + R_wb @ self.t_body_cam
+
+    def expose(self, radiance: np.ndarray) -> np.ndarray:
+        """Scene radiance (texture DN at the reference exposure) -> 8-bit image."""
+        e = self.spec.exposure
+        scale = e.gain * e.exposure_s / e.reference_exposure_s
+        normal = self._empty
+        if self.noise and (self.spec.noise_sigma > 0 or np.isfinite(e.electrons_per_dn)):
+            normal = self.rng.standard_normal(radiance.shape, dtype=np.float32)
+        shot_k = e.gain / e.electrons_per_dn if np.isfinite(e.electrons_per_dn) else 0.0
+        out = np.empty(radiance.shape, np.uint8)
+        _expose(radiance, normal, scale, e.black_level_dn, self.spec.noise_sigma ** 2, shot_k,
+                min(e.saturation_dn, 255.0), out)
+        return out
+
+    def capture(self, t_sim_s: float, state_at: Callable) -> Frame:
+        """The frame whose exposure opens at t_sim_s; state_at(t) gives the body state then
+        (an FdmState, or (q_wxyz, p_ned_m))."""
+        e = self.spec.exposure
+        t0_ns = round(t_sim_s * 1e9)
+        exp_ns = round(e.exposure_s * 1e9)
+        mid_ns = t0_ns + exp_ns // 2
+        n = self.blur_samples
+        radiance = None
+        depth = None
+        pose = None
+        for k in range(n):
+            t_ns = mid_ns if n == 1 else t0_ns + round((k + 0.5) * exp_ns / n)
+            R, p = self.camera_pose(*_body_pose(state_at(t_ns * 1e-9)))
+            img, d = self.renderer.render_radiance(R, p, self.rays)
+            if k == n // 2:
+                depth, pose = d, (R, p)
+            radiance = img if radiance is None else radiance + img
+        if n > 1:
+            radiance *= np.float32(1.0 / n)
+        return Frame(t_ns=mid_ns + round(self.spec.time_offset_s * 1e9), camera=self.spec.name,
+                     image=self.expose(radiance), depth_m=depth if self.with_depth else None, pose=pose)
+
+
+class StereoCameraModel:
+    """A hardware-triggered pair: both exposures open at the same instant."""
+
+    def __init__(self, spec: StereoSpec, renderer: HeightFieldRenderer,
+                 rng: np.random.Generator | int | None = None, **kw):
+        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        a, b = rng.spawn(2)
+        self.spec = spec
+        self.left = CameraModel(spec.left, renderer, a, **kw)
+        self.right = CameraModel(spec.right, renderer, b, **kw)
+
+    def capture(self, t_sim_s: float, state_at: Callable) -> tuple[Frame, Frame]:
+        return self.left.capture(t_sim_s, state_at), self.right.capture(t_sim_s, state_at)
+
+
+def set_render_threads(n: int | None = None) -> int:
+    """Threads the renderer uses (numba's pool; None: all cores). Returns the number set."""
+    n = numba.config.NUMBA_NUM_THREADS if n is None else int(n)
+    numba.set_num_threads(n)
+    return n

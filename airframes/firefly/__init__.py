@@ -2,7 +2,15 @@
 import math
 from pathlib import Path
 
-from airframes.spec import Airframe, Battery, CameraSpec, MotorModel, Rotor, Sensors, StereoSpec
+from airframes.spec import (
+    Airframe,
+    Battery,
+    CameraSpec,
+    MotorModel,
+    Rotor,
+    Sensors,
+    StereoSpec,
+)
 
 ARM_M = 0.215  # AscTec FireFly arm length (RotorS firefly.xacro)
 
@@ -14,14 +22,16 @@ ROTORS = tuple(
     for i in range(6)
 )
 
-# Cameras. All three are MT9V034-class (752x480 global-shutter monochrome, the sensor of the
-# mvBlueFOX-MLC200w that SFLY flew and of the VI-Sensor that recorded EuRoC). Intrinsics and
-# radtan distortion are EuRoC MAV's calibrations (mav0/cam0 and cam1 sensor.yaml), used as
-# they are rather than invented: with its barrel distortion (k1 = -0.283) EuRoC's cam0 sees
-# ~91 deg horizontally and ~106 deg across the diagonal (the 79 deg of 2 atan(376 / fx) ignores
-# the distortion), i.e. a wide-angle lens. A still wider lens would need an equidistant or
-# omnidirectional model (SFLY calibrated with OCamCalib); the radtan polynomial is not
-# trustworthy far beyond the range it was fitted over, so no wider radtan lens is made up here.
+# Cameras. All three are MT9V034-class: 752x480 global-shutter monochrome, the sensor of the
+# mvBlueFOX-MLC200w (Matrix Vision/Balluff manual) and of the VI-Sensor that recorded EuRoC
+# (MT9V034 stereo, 20 Hz). Intrinsics and radtan distortion are EuRoC MAV's calibrations
+# (mav0/cam0 and mav0/cam1 sensor.yaml), used as they are rather than invented. With its
+# barrel distortion (k1 = -0.283) EuRoC's cam0 sees 93 deg horizontally, 60 deg vertically
+# and 106 deg across the diagonal through the pixel edges (the 79 deg of 2 atan(376 / fx)
+# ignores the distortion): already a wide-angle lens. A still wider lens is normally
+# calibrated with an equidistant or omnidirectional model (Kalibr's equi, OCamCalib); a
+# radtan polynomial extrapolated past the range it was fitted over is not trustworthy, so
+# no wider radtan lens is made up here.
 _EUROC_CAM0 = dict(fx=458.654, fy=457.296, cx=367.215, cy=248.375,
                    dist=(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05))
 _EUROC_CAM1 = dict(fx=457.587, fy=456.134, cx=379.999, cy=255.238,

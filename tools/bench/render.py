@@ -1,0 +1,148 @@
+"""Camera rendering cost: ms per frame (mean, p95) and frames/s for the downward camera
+(cam0, 752x480) and the forward stereo pair (cam1 + cam2), on one core and on all cores,
+at 3 m and 15 m above the terrain, and whether three vehicles' cam0 at 30 Hz fit in one core.
+
+    python -m tools.bench.render [--frames 40] [--seed 1]
+
+The world is synthetic and built here (not bridge/worldgen.py): the default world's size,
+62 m x 52 m at 2 cm/px, ground undulating by 6 cm under a multi-octave texture, 36
+buildings 2-6 m wide and 2-8.3 m tall with flat roofs, and 80 pieces of clutter 0.2-1 m.
+Poses: random positions over the middle of the world, random heading, roll and pitch of
+a few degrees, the altitude counted from the terrain under the vehicle. Each case renders
+the same poses; the first render of a case is not timed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import cv2
+import numba
+import numpy as np
+
+from airframes.firefly import CAM0, CAM1, CAM2
+from bridge.camera import CameraModel, HeightFieldRenderer, PinholeRadtan
+from bridge.world import World
+from common.rotations import euler_to_quat, quat_to_dcm
+
+BUDGET_FPS = 3 * 30.0          # three vehicles' downward cameras
+
+
+def _noise(rng, shape, cells_amps) -> np.ndarray:
+    acc = np.zeros(shape, np.float32)
+    for cell, amp in cells_amps:
+        small = rng.random((max(2, round(shape[0] / cell) + 2), max(2, round(shape[1] / cell) + 2)))
+        acc += amp * cv2.resize(small.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    acc -= acc.min()
+    return acc / max(float(acc.max()), 1e-9)
+
+
+def synthetic_world(seed: int = 1, m_per_px: float = 0.02, size_m=(62.0, 52.0), buildings: int = 36,
+                    clutter: int = 80) -> World:
+    rows, cols = round(size_m[0] / m_per_px) + 1, round(size_m[1] / m_per_px) + 1
+    rng = np.random.default_rng(seed)
+    h = 0.06 * _noise(rng, (rows, cols), ((150, 1.0), (400, 1.2), (900, 1.0)))     # 6 cm undulation
+    for k in range(buildings + clutter):
+        big = k < buildings
+        extent = rng.uniform(2.0, 6.0, 2) if big else rng.uniform(0.3, 1.5, 2)
+        top = rng.uniform(2.0, 8.3) if big else rng.uniform(0.2, 1.0)
+        bh, bw = (extent / m_per_px).astype(int)
+        r, c = rng.integers(0, rows - bh), rng.integers(0, cols - bw)
+        h[r:r + bh, c:c + bw] = h[r:r + bh, c:c + bw].max() + top
+    tex = 18 + 220 * _noise(rng, (rows, cols), ((2, 0.15), (8, 0.25), (32, 0.25), (128, 0.2), (512, 0.15)))
+    return World(h.astype(np.float32), tex.astype(np.uint8), m_per_px, -size_m[0] / 2, -size_m[1] / 2)
+
+
+def poses(world: World, altitude_m: float, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        north, east = rng.uniform(-15.0, 15.0), rng.uniform(-12.0, 12.0)
+        q = euler_to_quat(rng.normal(0, 0.05), rng.normal(0, 0.05), rng.uniform(-np.pi, np.pi))
+        out.append((q, np.array([north, east, -(world.height_at(north, east) + altitude_m)])))
+    return out
+
+
+def camera_poses(spec, body_poses):
+    T = np.array(spec.T_body_camera)
+    res = []
+    for q, p in body_poses:
+        R_wb = quat_to_dcm(q)
+        res.append((R_wb @ T[:3, :3], p + R_wb @ T[:3, 3]))
+    return res
+
+
+def time_case(renderer, rays_list, cam_poses_list) -> np.ndarray:
+    """Seconds per frame (one entry per pose; a frame renders every camera in the list)."""
+    for rays, cam_poses in zip(rays_list, cam_poses_list):
+        renderer.render(*cam_poses[0], rays)                 # warm-up (JIT or cache load, pages)
+    ts = []
+    for k in range(len(cam_poses_list[0])):
+        t0 = time.perf_counter()
+        for rays, cam_poses in zip(rays_list, cam_poses_list):
+            renderer.render(*cam_poses[k], rays)
+        ts.append(time.perf_counter() - t0)
+    return np.array(ts)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40, help="poses per case")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    world = synthetic_world(args.seed)
+    t_world = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    renderer = HeightFieldRenderer(world)
+    t_pyr = time.perf_counter() - t0
+    rays = {s.name: PinholeRadtan.from_spec(s).ray_table() for s in (CAM0, CAM1, CAM2)}
+    t0 = time.perf_counter()
+    renderer.render(np.eye(3), np.array([0.0, 0.0, -20.0]), rays["cam0"])
+    t_first = time.perf_counter() - t0
+    cores = numba.config.NUMBA_NUM_THREADS
+    print(f"world {world.shape[1]}x{world.shape[0]} cells ({world.m_per_px * 100:.0f} cm/px), "
+          f"built in {t_world:.1f} s; pyramid {renderer.levels} levels in {t_pyr:.2f} s; "
+          f"first render (JIT or cache load) {t_first:.1f} s; {cores} cores")
+    print(f"{'case':<34s} {'threads':>7s} {'mean ms':>8s} {'p95 ms':>8s} {'frames/s':>9s}")
+    single = {}
+    for altitude in (3.0, 15.0):
+        body = poses(world, altitude, args.frames, args.seed)
+        cases = [("mono cam0 752x480", [rays["cam0"]], [camera_poses(CAM0, body)]),
+                 ("stereo cam1+cam2 (per pair)", [rays["cam1"], rays["cam2"]],
+                  [camera_poses(CAM1, body), camera_poses(CAM2, body)])]
+        for name, rl, pl in cases:
+            for threads in sorted({1, cores}):
+                numba.set_num_threads(threads)
+                ts = time_case(renderer, rl, pl) * 1e3
+                numba.set_num_threads(cores)
+                label = f"{name}, {altitude:g} m"
+                print(f"{label:<34s} {threads:>7d} {ts.mean():8.1f} {np.percentile(ts, 95):8.1f} "
+                      f"{1e3 / ts.mean():9.1f}")
+                if threads == 1 and name.startswith("mono"):
+                    single[altitude] = ts.mean()
+
+    # sensor effects on top of the render (exposure, noise), one core
+    numba.set_num_threads(1)
+    model = CameraModel(CAM0, renderer, rng=np.random.default_rng(args.seed))
+    body = poses(world, 3.0, 10, args.seed)
+    model.capture(0.0, lambda t: body[0])
+    t0 = time.perf_counter()
+    for k, b in enumerate(body):
+        model.capture(k / 30.0, lambda t, b=b: b)
+    t_capture = (time.perf_counter() - t0) / len(body) * 1e3
+    numba.set_num_threads(cores)
+    print(f"cam0 capture (render + exposure + noise), 3 m, 1 thread: {t_capture:.1f} ms per frame")
+
+    print(f"budget: {BUDGET_FPS:.0f} downward frames/s (3 vehicles x 30 Hz) on one core")
+    for altitude, ms in single.items():
+        load = BUDGET_FPS * ms / 1e3
+        print(f"  at {altitude:g} m: {ms:.1f} ms/frame -> {load * 100:.0f} % of a core: "
+              f"{'fits' if load < 1.0 else 'does NOT fit'} (needs < {1e3 / BUDGET_FPS:.1f} ms/frame)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

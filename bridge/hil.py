@@ -133,6 +133,7 @@ class HilBridge:
         self.world = None                                        # bridge.world.World: ground contact on its DEM
         self.world_offset_ned_m = (0.0, 0.0)                     # this vehicle's origin in the world frame
         self.last_imu = None                                     # the IMU reading sent in the last HIL_SENSOR
+        self.cameras = None                                      # bridge.camera_rig.CameraRig: frames on sim time
         self._scheduled: list[tuple[int, int, int]] = []
         self.state: FdmState = fdm.state()
 
@@ -145,6 +146,8 @@ class HilBridge:
         """Sample the sensors at the current time and send this exchange's messages."""
         st = self.state = self.fdm.state()
         t = self.t_us
+        if self.cameras is not None:
+            self.cameras.on_state(t, st.q_wxyz, st.p_ned_m)
         m = self.ep.mav
         msgs = []
         if self._mocap_due.due(t):

@@ -1145,3 +1145,12 @@ def corner_count(image: np.ndarray, max_corners: int = 1000, quality: float = 0.
     pts = cv2.goodFeaturesToTrack(image, maxCorners=max_corners, qualityLevel=quality,
                                   minDistance=min_distance, blockSize=7)
     return 0 if pts is None else len(pts)
+
+
+def scenario_world(name: str, seed: int, margin_m: float = 10.0) -> World | None:
+    """The world a scenario names: "" none (flat ground), "firefighter" the generated area, else a world folder."""
+    if name == "":
+        return None
+    if name == "firefighter":
+        return firefighter_area(seed, margin_m=margin_m)
+    return load_world_folder(name)

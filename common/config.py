@@ -74,6 +74,12 @@ class Scenario:
     )
     failures: tuple[FailureStep, ...] = ()
     params: dict = field(default_factory=dict)     # FCU parameters set at start, e.g. {SYS_FAILURE_EN = 1}
+    world: str = ""                  # "" flat ground, no cameras; "firefighter" (generated from seed); a world folder
+    world_margin_m: float = 10.0     # "firefighter": open ground around the area (24 m for 20 m views at its corners)
+    cameras: tuple[str, ...] = ("cam0",)   # the airframe's cameras the bridge renders when there is a world
+    camera_time_offset_s: float | None = None   # camera minus IMU stamp offset for every camera (None: the airframe's)
+
+    WORLDS = ("firefighter",)
 
     def validate(self) -> "Scenario":
         if self.vehicles < 1 or self.vehicles > 32:
@@ -93,6 +99,13 @@ class Scenario:
                 raise ScenarioError(f"failures: unknown type '{f.type}' (known: {', '.join(FailureStep.TYPES)})")
             if not isinstance(f.motor, int) or f.motor < 0:
                 raise ScenarioError(f"failures: motor {f.motor!r} must be 1..n or 0 for all")
+        if not (self.world_margin_m >= 0 and math.isfinite(self.world_margin_m)):
+            raise ScenarioError(f"world_margin_m = {self.world_margin_m}: must be >= 0")
+        off = self.camera_time_offset_s
+        if off is not None and (isinstance(off, bool) or not isinstance(off, (int, float)) or abs(off) >= 1.0):
+            raise ScenarioError(f"camera_time_offset_s = {off!r}: must be seconds, |offset| < 1")
+        if not all(isinstance(c, str) for c in self.cameras):
+            raise ScenarioError(f"cameras = {list(self.cameras)!r}: must be camera names such as \"cam0\"")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -120,6 +133,10 @@ def _build(cls, data: dict, where: str):
                 raise ScenarioError(f"{where}: {name} must be an array of tables ([[{name}]])")
             item = PlanStep if name == "plan" else FailureStep
             kwargs[name] = tuple(_build(item, s, f"{where}[[{name}]] #{i + 1}") for i, s in enumerate(value))
+        elif cls is Scenario and name == "cameras":
+            if not isinstance(value, list):
+                raise ScenarioError(f"{where}: cameras must be an array of names, e.g. [\"cam0\"]")
+            kwargs[name] = tuple(value)
         elif cls is Scenario and name == "params":
             if not isinstance(value, dict):
                 raise ScenarioError(f"{where}: params must be a table ([params])")
@@ -149,6 +166,9 @@ def load_scenario(path: str | Path | None) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario file {p}: {exc}") from None
     data.setdefault("name", p.stem)
+    world = data.get("world")
+    if isinstance(world, str) and world not in ("",) + Scenario.WORLDS and not Path(world).is_absolute():
+        data["world"] = str(p.parent / world)          # a world folder is named relative to the scenario file
     return _build(Scenario, data, str(p)).validate()
 
 

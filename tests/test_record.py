@@ -48,5 +48,5 @@ def test_evo_reads_the_ground_truth(dataset):
 def test_frames_go_into_the_rerun_recording(dataset):
     from conftest import rerun_verify_and_list
     listing = rerun_verify_and_list(dataset / "run.rrd")
-    assert "/world/vehicle/cam0 - data columns: [EncodedImage:blob" in listing, listing[-1500:]
+    assert "/world/vehicle1/cam0 - data columns: [EncodedImage:blob" in listing, listing[-1500:]
     assert "Pinhole:image_from_camera" in listing

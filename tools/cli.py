@@ -128,15 +128,18 @@ def cmd_bridge(args) -> int:
         tlog = TlogWriter(Path(args.out) / "hil.tlog")
     ep = MavEndpoint(link, sysid=sysid, compid=cfg.compid, tlog=tlog)
     bridge = HilBridge(af, fdm, ep, cfg, seed=sc.seed * 1000 + sysid)
+    frames = _bridge_world_and_cameras(bridge, sc, af, args.frames, sysid)
     duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     stop = _Stop()
     truth = []
     t0 = time.monotonic()
     try:
-        _run_bridge_recording(bridge, duration, args.speed, stop, truth)
+        _run_bridge_recording(bridge, duration, args.speed, stop, truth, frames)
     finally:
         if tlog:
             tlog.close()
+        if frames is not None:
+            frames.link.close()
         if args.out:
             import numpy as np
             from tools.recorder import write_tum
@@ -146,15 +149,42 @@ def cmd_bridge(args) -> int:
     stats = ep.stats()
     print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges, "
           f"HIL link {json.dumps(stats)}")
+    if frames is not None:
+        print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "
+              f"{frames.dropped} dropped on {args.frames}")
     return 0
 
 
-def _run_bridge_recording(bridge, duration, speed, stop, truth: list) -> None:
-    """Run the bridge, keeping ground truth at 100 Hz."""
+def _bridge_world_and_cameras(bridge, sc, af, frames_url, sysid):
+    """The scenario's world under the vehicle; with --frames, its cameras on a frame link (a FrameSender)."""
+    from bridge.worldgen import scenario_world
+    world = scenario_world(sc.world, sc.seed, sc.world_margin_m)
+    bridge.world = world                                   # ground contact on the world's DEM
+    if frames_url is None:
+        return None
+    if world is None:
+        raise SflyError("--frames needs a world to see: set world = \"firefighter\" (or a world folder) in the scenario")
+    from bridge.camera import HeightFieldRenderer
+    from bridge.camera_rig import CameraRig, frame_link_sink
+    from common.framelink import FrameSender
+    from common.links import open_link
+    from tools.sim import scenario_cameras
+    rig = CameraRig(scenario_cameras(sc, af), HeightFieldRenderer(world), seed=sc.seed * 1000 + sysid + 500,
+                    noise=sc.sensors.noise)
+    sender = FrameSender(open_link(frames_url))
+    rig.add_sink(frame_link_sink(sender, rig))
+    bridge.cameras = rig
+    return sender
+
+
+def _run_bridge_recording(bridge, duration, speed, stop, truth: list, frames=None) -> None:
+    """Run the bridge, keeping ground truth at 100 Hz (and the frame link moving)."""
     from common.clock import Every
     due = Every(100)
 
     def record(b):
+        if frames is not None:
+            frames.flush()
         if due.due(b.t_us):
             st = b.state
             truth.append((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
@@ -257,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--speed", type=float, default=0.0, help="pace to the wall clock (1 = real time, 0 = lockstep only)")
     b.add_argument("--peer-timeout", type=float, default=0.5, help="report a silent autopilot after this many s")
     b.add_argument("--out", help="folder for hil.tlog and groundtruth.tum")
+    b.add_argument("--frames", metavar="URL", help="send the scenario's cameras on this link (frame link, e.g. "
+                   "tcpin:127.0.0.1:4600); needs a world in the scenario")
     b.set_defaults(func=cmd_bridge)
 
     a = sub.add_parser("autopilot", help="run the emulated flight controller (LLP + HLP)")

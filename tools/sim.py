@@ -29,7 +29,7 @@ from common.links import memory_pair, open_link
 from common.mavlink_io import MavEndpoint
 from common.tlog import TlogWriter
 from groundstation.pilot import ScriptedPilot
-from tools.recorder import VehicleRecord, write_rerun, write_tum
+from tools.recorder import RunRecording, VehicleRecord, write_tum
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,21 @@ class Vehicle:
     pilot: ScriptedPilot
     record: VehicleRecord
     tlogs: list
+    cameras: object | None = None          # bridge.camera_rig.CameraRig when the scenario has a world
+    frames: object | None = None           # companion.camera.FrameQueue: the in-process hand-off to the companion
+
+
+def scenario_cameras(scenario: Scenario, airframe) -> list:
+    """The airframe's cameras the scenario names, with the scenario's camera-IMU offset applied."""
+    known = {c.name: c for c in airframe.cameras}
+    for name in scenario.cameras:
+        if name not in known:
+            raise SflyError(f"scenario cameras: airframe {airframe.name} has no camera '{name}' "
+                            f"(has: {', '.join(known) or 'none'})")
+    specs = [known[n] for n in scenario.cameras]
+    if scenario.camera_time_offset_s is not None:
+        specs = [dataclasses.replace(c, time_offset_s=float(scenario.camera_time_offset_s)) for c in specs]
+    return specs
 
 
 def gcs_url_for(base_url: str | None, index: int) -> str | None:
@@ -72,6 +87,14 @@ class Simulation:
         self.t_us = 0
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
+        from bridge.worldgen import scenario_world
+        self.world = scenario_world(scenario.world, scenario.seed, scenario.world_margin_m)
+        self.camera_specs = scenario_cameras(scenario, self.airframe) if self.world is not None else []
+        self.renderer = None
+        if self.camera_specs:
+            from bridge.camera import HeightFieldRenderer
+            self.renderer = HeightFieldRenderer(self.world)
+        self.recording = RunRecording(out_dir / "run.rrd") if out_dir is not None else None
         self.vehicles = [self._build_vehicle(i) for i in range(scenario.vehicles)]
 
     def vehicle_folder(self, sysid: int) -> Path:
@@ -107,6 +130,12 @@ class Simulation:
                                         sensors=sc.sensors, sysid=sysid),
                            seed=sc.seed * 1000 + sysid)
         bridge.schedule_failures([(f.t_s, f.motor, FailureStep.TYPES[f.type]) for f in sc.failures])
+        rig = queue = None
+        if self.world is not None:
+            bridge.world, bridge.world_offset_ned_m = self.world, offset[:2]
+        if self.renderer is not None:
+            rig, queue = self._cameras(sysid, offset)
+            bridge.cameras = rig
         fcu_sim_ep = MavEndpoint(fcu_end, sysid=sysid, compid=1)
         links = []
         url = gcs_url_for(self.gcs_url, i)
@@ -126,7 +155,23 @@ class Simulation:
         pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
         pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m,
                               on_message=lambda m, r=record: self._on_pilot_message(r, m))
-        return Vehicle(i, sysid, home, offset, bridge, fcu, pilot, record, tlogs)
+        return Vehicle(i, sysid, home, offset, bridge, fcu, pilot, record, tlogs, rig, queue)
+
+    def _cameras(self, sysid: int, offset):
+        """The vehicle's camera rig: frames to the companion's in-process queue and to run.rrd."""
+        from bridge.camera_rig import CameraRig
+        from companion.camera import CameraFrame, FrameQueue
+        sc = self.scenario
+        rig = CameraRig(self.camera_specs, self.renderer, seed=sc.seed * 1000 + sysid + 500,
+                        noise=sc.sensors.noise, world_offset_ned_m=offset[:2])
+        queue = FrameQueue()
+        rig.add_sink(lambda f: queue.put(CameraFrame(f.t_ns, f.camera, f.image)))
+        if self.recording is not None:
+            entity = f"world/vehicle{sysid}"
+            for spec in self.camera_specs:
+                self.recording.add_camera(entity, spec)
+            rig.add_sink(lambda f: self.recording.frame(entity, f.camera, f.t_ns, f.image))
+        return rig, queue
 
     def _on_pilot_message(self, record: VehicleRecord, msg) -> None:
         if msg.get_type() == "POSITION_TARGET_LOCAL_NED":
@@ -180,8 +225,8 @@ class Simulation:
             for v in self.vehicles:
                 self._plot(v)
             try:
-                write_rerun(self.out_dir / "run.rrd", [v.record for v in self.vehicles],
-                            [v.offset_ned_m for v in self.vehicles])
+                self.recording.add_vehicles([v.record for v in self.vehicles], [v.offset_ned_m for v in self.vehicles])
+                self.recording.close()
             except Exception as exc:      # a recording failure must not lose the rest of the run folder
                 log.error("could not write the Rerun recording: %s", exc)
             write_effective(self.scenario, {
@@ -223,6 +268,9 @@ class Simulation:
                  "rotor_failure_detected": None if v.fcu.detected_rotor is None else {
                      "motor": v.fcu.detected_rotor + 1, "t_s": v.fcu.rotor_failure_t_us * 1e-6},
                  "hil_link": v.bridge.ep.stats()}
+            if v.cameras is not None:
+                s["camera_frames"] = dict(v.cameras.frames)
+                s["render_wall_s"] = round(v.cameras.render_s, 3)
             out["vehicles"].append(s)
         return out
 

@@ -1147,10 +1147,40 @@ def corner_count(image: np.ndarray, max_corners: int = 1000, quality: float = 0.
     return 0 if pts is None else len(pts)
 
 
+# hazards for vision tests, in the margin south and west of the area (NED, metres):
+# a plain grey tarpaulin (no texture at all) and a white sheet in the sun (saturates the camera)
+TARP_NED = ((-12.8, -3.2), (-1.0, 11.0))          # (north range, east range)
+GLARE_NED = ((2.0, 14.0), (-12.8, -3.2))
+TARP_DN, GLARE_DN = 128, 255
+
+
+def add_hazards(world: World) -> World:
+    """The world with the tarpaulin and the glare sheet painted on its ground (heights unchanged)."""
+    tex = world.texture.copy()
+    for (n_lo, n_hi), (e_lo, e_hi) in (TARP_NED, GLARE_NED):
+        r0, r1 = (int(round((x - world.north0_m) / world.m_per_px)) for x in (n_lo, n_hi))
+        c0, c1 = (int(round((x - world.east0_m) / world.m_per_px)) for x in (e_lo, e_hi))
+        if min(r0, c0) < 0 or r1 >= tex.shape[0] or c1 >= tex.shape[1]:
+            raise WorldError("add_hazards: the world's margin is too small for the hazard patches (needs >= 10 m)")
+    (tn, te), (gn, ge) = TARP_NED, GLARE_NED
+    for ((n_lo, n_hi), (e_lo, e_hi)), value in (((tn, te), TARP_DN), ((gn, ge), GLARE_DN)):
+        r0, r1 = (int(round((x - world.north0_m) / world.m_per_px)) for x in (n_lo, n_hi))
+        c0, c1 = (int(round((x - world.east0_m) / world.m_per_px)) for x in (e_lo, e_hi))
+        tex[r0:r1 + 1, c0:c1 + 1] = value
+    return World(height_m=world.height_m, texture=tex, m_per_px=world.m_per_px, north0_m=world.north0_m,
+                 east0_m=world.east0_m)
+
+
+WORLD_NAMES = ("firefighter", "firefighter-hazards")
+
+
 def scenario_world(name: str, seed: int, margin_m: float = 10.0) -> World | None:
-    """The world a scenario names: "" none (flat ground), "firefighter" the generated area, else a world folder."""
+    """The world a scenario names: "" none (flat ground), "firefighter" the generated area,
+    "firefighter-hazards" the same with a textureless tarpaulin and a saturating sheet, else a world folder."""
     if name == "":
         return None
     if name == "firefighter":
         return firefighter_area(seed, margin_m=margin_m)
+    if name == "firefighter-hazards":
+        return add_hazards(firefighter_area(seed, margin_m=margin_m))
     return load_world_folder(name)

@@ -79,7 +79,7 @@ class Scenario:
     cameras: tuple[str, ...] = ("cam0",)   # the airframe's cameras the bridge renders when there is a world
     camera_time_offset_s: float | None = None   # camera minus IMU stamp offset for every camera (None: the airframe's)
 
-    WORLDS = ("firefighter",)
+    WORLDS = ("firefighter", "firefighter-hazards")
 
     def validate(self) -> "Scenario":
         if self.vehicles < 1 or self.vehicles > 32:

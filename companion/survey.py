@@ -26,6 +26,8 @@ class SurveyPath:
     """Piecewise-linear in position with a smooth speed profile; yaw linear per leg."""
     waypoints: np.ndarray          # (n, 4): north, east, down, yaw
     speed_mps: float = 1.5
+    yaw_rate_dps: float = 30.0     # heading turns at most this fast
+    leg_min_s: tuple[float, ...] | None = None   # per leg: at least this long (a hold: a leg that stays put)
 
     def duration_s(self) -> float:
         return float(sum(self._leg_times()))
@@ -33,10 +35,11 @@ class SurveyPath:
     def _leg_times(self) -> list[float]:
         w = self.waypoints
         out = []
-        for a, b in zip(w[:-1], w[1:]):
+        for k, (a, b) in enumerate(zip(w[:-1], w[1:])):
             d = float(np.linalg.norm(b[:3] - a[:3]))
             turn = abs(math.remainder(b[3] - a[3], 2 * math.pi))
-            out.append(max(d / self.speed_mps, turn / math.radians(30.0), 1.0))   # 30 deg/s at most
+            least = self.leg_min_s[k] if self.leg_min_s and self.leg_min_s[k] > 0 else 1.0
+            out.append(max(d / self.speed_mps, turn / math.radians(self.yaw_rate_dps), least))
         return out
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, float]:

@@ -251,12 +251,19 @@ def cmd_record(args) -> int:
     if (out / "mav0").exists():
         from common.errors import SflyError
         raise SflyError(f"{out}/mav0 exists: choose another --out or remove it")
-    s = record(out, seed=args.seed if args.seed is not None else 1, duration_s=args.duration,
-               stereo=not args.mono, scenario=sc)
-    print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, survey "
+    from tools.sequences import sequence_path
+    seed = args.seed if args.seed is not None else 1
+    path, world = sequence_path(args.sequence, seed)
+    s = record(out, seed=seed, duration_s=args.duration, stereo=not args.mono, scenario=sc, path=path, world=world)
+    print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, {args.sequence or 'survey'} "
           f"{s['path_length_m']:.0f} m{'' if s['survey_completed'] else ', cut short'}) in {s['wall_time_s']:.1f} s")
     print(f"EuRoC data set: {out}")
     return 0
+
+
+def cmd_vo(args) -> int:
+    from tools.vo import cmd_vo as run
+    return run(args)
 
 
 # --------------------------------------------------------------------------- main
@@ -307,8 +314,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, help="simulated seconds (default: the whole survey and landing)")
     r.add_argument("--seed", type=int, help="varies the world and the survey path (default 1)")
     r.add_argument("--mono", action="store_true", help="only the downward camera cam0")
+    r.add_argument("--sequence", help="a named flight (tools/sequences.py: hover, slow, fast, rotation, altitude, "
+                   "structures, textureless, saturated, fast-rotation; default: the seeded survey)")
     r.add_argument("--out", required=True, help="data-set folder")
     r.set_defaults(func=cmd_record)
+
+    o = sub.add_parser("vo", help="run the visual odometry on a EuRoC-layout folder, write a TUM trajectory")
+    o.add_argument("folder", help="EuRoC ASL folder (from sfly record, or a public EuRoC sequence)")
+    o.add_argument("--out", required=True, help="TUM trajectory to write (camera poses, up to scale)")
+    o.add_argument("--camera", default="cam0", help="camera folder (default cam0)")
+    o.add_argument("--max-frames", type=int, help="stop after this many frames")
+    o.add_argument("--no-gyro", action="store_true", help="do not use imu0's gyro for the rotation prior")
+    o.add_argument("--quiet", action="store_true", help="no progress bar")
+    o.set_defaults(func=cmd_vo)
 
     from tools import params_cli
     params_cli.register(sub)

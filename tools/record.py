@@ -44,7 +44,7 @@ def imu_info(af: Airframe) -> ImuInfo:
 
 
 def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo: bool = True,
-           scenario: Scenario | None = None, path: SurveyPath | None = None) -> dict:
+           scenario: Scenario | None = None, path: SurveyPath | None = None, world: str | None = None) -> dict:
     """Fly `path` (default: the seeded survey) over the scenario's world (default: the firefighter
     area) and write the EuRoC folder `out`. The cameras are the bridge's (bridge.camera_rig):
     exposure, saturation, noise, motion blur and the camera-IMU time offset as the airframe has them."""
@@ -55,7 +55,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
     end_s = start_s + path.duration_s() + 2.0
     base = scenario or Scenario()
     names = tuple(c.name for c in _airframe(base).cameras if stereo or c.name == "cam0")
-    sc = dataclasses.replace(base, seed=seed, vehicles=1, world=base.world or "firefighter", cameras=names,
+    sc = dataclasses.replace(base, seed=seed, vehicles=1, world=world or base.world or "firefighter", cameras=names,
                              plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", 3.0), PlanStep(end_s + 1.0, "land")))
     total_s = duration_s if duration_s is not None else end_s + 10.0
     sim = Simulation(sc, gcs_url=None, speed=0)

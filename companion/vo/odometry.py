@@ -1,0 +1,580 @@
+"""Monocular keyframe visual odometry (PTAM as SFLY adapted it: keyframes, a bounded local
+bundle adjustment, relocalisation), with KLT tracking between frames.
+
+One frame, `VisualOdometry.process(t_ns, image, gyro)`:
+
+1. Predict the inter-frame rotation from the gyro (samples between the two frames, rotated
+   into the camera by T_BS); predict the pose (that rotation, constant velocity).
+2. Track the features of the previous frame into this one with pyramidal KLT, started at
+   their predicted positions (map points: projected with the predicted pose; candidates:
+   their bearings rotated), so fast rotations do not leave the search window.
+3. Pose: PnP RANSAC on the map points (3-D) and their tracked pixels (undistorted), then
+   Levenberg-Marquardt on the inliers; outliers' tracks are dropped. Quality: inlier count,
+   inlier ratio, RMS reprojection error, and the 6x6 pose covariance sigma^2 (J^T J)^-1.
+4. Keyframe when the tracked map points fall under a fraction of the last keyframe's, or the
+   camera has moved a fraction of the scene depth: candidates (corners tracked since an
+   earlier keyframe) are triangulated against it (parallax, cheirality and reprojection
+   checks), new FAST corners fill empty grid cells, ORB descriptors are stored for
+   relocalisation, and the local bundle adjustment runs over the newest keyframes.
+5. Lost when too few inliers remain or the pose jumps: the output says LOST and carries no
+   pose (never a wrong one); each following frame tries to relocalise: ORB matched against
+   the stored keyframes' descriptors, PnP RANSAC on their map points; on success the state
+   is RELOCALISED and tracking resumes from the inliers.
+
+Initialisation (two views): FAST corners of a reference frame are tracked until their
+rotation-compensated parallax is large enough; the essential matrix (RANSAC, five-point)
+gives the relative pose, triangulated points with enough parallax make the first map, and
+the translation between the two views sets the unit of length. Poses are T_world_camera,
+the world being the first keyframe's camera frame (up to scale: the EKF resolves scale).
+"""
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from companion.vo.ba import local_ba
+from companion.vo.features import CornerDetector, Describer, PinholeCamera, pyramid, track
+
+log = logging.getLogger(__name__)
+
+
+class VoState(enum.Enum):
+    INITIALISING = "initialising"
+    TRACKING = "tracking"
+    LOST = "lost"
+    RELOCALISED = "relocalised"
+
+
+@dataclass
+class VoConfig:
+    max_features: int = 220           # tracked per frame at most (map points + candidates)
+    cell_px: int = 28                 # one corner per cell
+    fast_threshold: int = 12
+    init_parallax_px: float = 18.0    # median rotation-compensated flow before two-view initialisation
+    init_min_points: int = 60
+    min_inliers: int = 25             # fewer: lost
+    min_inlier_ratio: float = 0.4
+    pnp_threshold_px: float = 2.0
+    kf_track_ratio: float = 0.6       # keyframe when tracked map points < this x those at the last keyframe
+    kf_distance_ratio: float = 0.12   # ... or the camera moved this fraction of the median scene depth
+    kf_min_frames: int = 3
+    kf_max_frames: int = 60
+    window: int = 6                   # keyframes in the local bundle adjustment
+    min_parallax_deg: float = 1.0     # triangulation
+    max_jump_depth_ratio: float = 0.5  # a pose step larger than this x scene depth between frames: lost
+    reloc_keyframes: int = 12         # newest keyframes tried first when relocalising (plus the nearest)
+    reloc_min_inliers: int = 30
+    reloc_every: int = 1              # frames between relocalisation attempts while lost
+    sigma_px: float = 1.0             # measurement noise for BA and the covariance
+
+
+@dataclass
+class Keyframe:
+    id: int
+    t_ns: int
+    R_cw: np.ndarray
+    t_cw: np.ndarray
+    px: np.ndarray                    # (M, 2) features at creation (pixels)
+    x: np.ndarray                     # (M, 2) normalised
+    point_ids: np.ndarray             # (M,) map point of each feature, -1 none (yet)
+    desc: np.ndarray                  # (M, 32) ORB, rows valid where has_desc
+    has_desc: np.ndarray              # (M,) bool
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R_cw.T @ self.t_cw
+
+
+@dataclass
+class MapPoint:
+    id: int
+    X: np.ndarray                     # world
+    obs: dict = field(default_factory=dict)     # keyframe id -> normalised observation (2,)
+
+
+@dataclass
+class VoResult:
+    t_ns: int
+    state: VoState
+    T_wc: np.ndarray | None           # 4x4 pose of the camera in the VO world; None when not tracking
+    cov: np.ndarray | None            # 6x6 covariance of (rotation, translation) of T_cw, world units
+    tracked: int = 0                  # features tracked into this frame
+    inliers: int = 0                  # map points supporting the pose
+    inlier_ratio: float = 0.0
+    reproj_px: float = float("nan")   # RMS reprojection error of the inliers
+    keyframe: bool = False
+    keyframe_id: int | None = None
+
+    @property
+    def quality(self) -> float:
+        """0..1: inlier support of the pose (0 when not tracking)."""
+        if self.T_wc is None:
+            return 0.0
+        return float(min(1.0, self.inliers / 100.0) * self.inlier_ratio)
+
+
+def _rodrigues(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].reshape(3)
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))[0]
+
+
+class GyroIntegrator:
+    """Rotation of the camera between two times from gyro samples (body rates, rad/s)."""
+
+    def __init__(self, R_body_cam: np.ndarray):
+        self.R_bc = np.asarray(R_body_cam, float)
+
+    def camera_rotation(self, t0_ns: int, t1_ns: int, t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray | None:
+        """R_c1c0 (a world vector v: v_c1 = R_c1c0 v_c0 for a static camera-frame direction), or None."""
+        if t_ns is None or len(t_ns) < 2 or t1_ns <= t0_ns:
+            return None
+        i0 = max(int(np.searchsorted(t_ns, t0_ns, side="right")) - 1, 0)
+        i1 = min(int(np.searchsorted(t_ns, t1_ns, side="left")), len(t_ns) - 1)
+        if t_ns[i0] > t0_ns or t_ns[i1] < t1_ns:
+            return None
+        R = np.eye(3)                 # R_b0_b (body at t relative to t0)
+        for k in range(i0, i1):
+            a, b = max(t_ns[k], t0_ns), min(t_ns[k + 1], t1_ns)
+            if b <= a:
+                continue
+            w = 0.5 * (gyro[k] + gyro[k + 1])
+            R = R @ _so3_exp(w * (b - a) * 1e-9)
+        R_c0c1 = self.R_bc.T @ R @ self.R_bc
+        return R_c0c1.T
+
+
+class VisualOdometry:
+    def __init__(self, camera: PinholeCamera, R_body_cam: np.ndarray | None = None, config: VoConfig | None = None):
+        self.cam = camera
+        self.cfg = config or VoConfig()
+        self.gyro = GyroIntegrator(np.eye(3) if R_body_cam is None else R_body_cam)
+        self.detector = CornerDetector(self.cfg.cell_px, self.cfg.fast_threshold)
+        self.describer = Describer()
+        self.sigma = self.cfg.sigma_px / camera.f
+        self.keyframes: dict[int, Keyframe] = {}
+        self.points: dict[int, MapPoint] = {}
+        self._next_kf = 0
+        self._next_pt = 0
+        self.state = VoState.INITIALISING
+        self.frames = 0
+        self.keyframe_count = 0
+        self.losses = 0
+        self.relocalisations = 0
+        self._reset_tracks()
+        self._prev_img = None
+        self._prev_pyr = None
+        self._prev_t = None
+        self._R_cw = np.eye(3)
+        self._t_cw = np.zeros(3)
+        self._velocity = np.zeros(3)             # camera centre per frame
+        self._last_kf: Keyframe | None = None
+        self._since_kf = 0
+        self._kf_tracked = 0
+        self._ref = None                         # initialisation: (t_ns, px, x) of the reference frame
+        self._lost_frames = 0
+        self._depth = 1.0                        # median scene depth (world units)
+        self.ba_stats = None
+
+    # ------------------------------------------------------------------ tracks
+    def _reset_tracks(self):
+        self.trk_px = np.zeros((0, 2), np.float32)
+        self.trk_pid = np.zeros(0, np.int64)          # map point, -1 candidate
+        self.trk_kf = np.zeros(0, np.int64)           # candidate's first keyframe, -1 for map points
+        self.trk_fi = np.zeros(0, np.int64)           # its feature index there
+
+    def _keep(self, mask: np.ndarray):
+        self.trk_px, self.trk_pid = self.trk_px[mask], self.trk_pid[mask]
+        self.trk_kf, self.trk_fi = self.trk_kf[mask], self.trk_fi[mask]
+
+    # ------------------------------------------------------------------ main entry
+    def process(self, t_ns: int, image: np.ndarray, imu_t_ns: np.ndarray | None = None,
+                gyro: np.ndarray | None = None) -> VoResult:
+        """One frame; gyro samples (body rad/s) around the interval since the previous frame, if any."""
+        if image.ndim != 2 or image.dtype != np.uint8:
+            raise ValueError(f"VO: expected a mono uint8 image, got {image.shape} {image.dtype}")
+        self.frames += 1
+        pyr = pyramid(image)
+        R_c1c0 = None
+        if self._prev_t is not None and gyro is not None:
+            R_c1c0 = self.gyro.camera_rotation(self._prev_t, t_ns, imu_t_ns, gyro)
+        if self.state == VoState.INITIALISING:
+            res = self._initialise(t_ns, image, pyr, R_c1c0)
+        elif self.state == VoState.LOST:
+            res = self._relocalise(t_ns, image, pyr)
+        else:
+            res = self._track(t_ns, image, pyr, R_c1c0)
+        self._prev_img, self._prev_pyr, self._prev_t = image, pyr, t_ns
+        return res
+
+    # ------------------------------------------------------------------ initialisation
+    def _initialise(self, t_ns, image, pyr, R_c1c0) -> VoResult:
+        cfg = self.cfg
+        if self._ref is None or len(self.trk_px) < cfg.init_min_points:
+            px = self.detector.detect(image, max_new=cfg.max_features)
+            self._ref = {"t": t_ns, "px": px.copy(), "x": self.cam.undistort(px), "R_c0": np.eye(3), "img": image}
+            self.trk_px = px
+            self.trk_pid = np.full(len(px), -1, np.int64)
+            self.trk_kf = np.full(len(px), -1, np.int64)
+            self.trk_fi = np.arange(len(px), dtype=np.int64)
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=len(px))
+        ref = self._ref
+        R_acc = ref["R_c0"] if R_c1c0 is None else R_c1c0 @ ref["R_c0"]      # R_c_ref
+        ref["R_c0"] = R_acc
+        guess = self._rotate_pixels(self.trk_px, R_c1c0) if R_c1c0 is not None else None
+        p1, ok = track(self._prev_pyr, pyr, self.trk_px, guess)
+        ok &= self.cam.inside(p1)
+        self.trk_px = p1
+        self._keep(ok)
+        n = len(self.trk_px)
+        if n < cfg.init_min_points:
+            self._ref = None
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        x_ref = ref["x"][self.trk_fi]
+        x_cur = self.cam.undistort(self.trk_px)
+        # parallax after removing the rotation (gyro): the bearings of the reference rotated into now
+        b = np.column_stack([x_ref, np.ones(n)]) @ R_acc.T
+        x_rot = b[:, :2] / b[:, 2:3]
+        parallax = np.median(np.linalg.norm(x_cur - x_rot, axis=1)) * self.cam.f
+        if parallax < cfg.init_parallax_px:
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        E, mask = cv2.findEssentialMat(x_ref, x_cur, np.eye(3), cv2.RANSAC, 0.999, 1.5 / self.cam.f)
+        if E is None or E.shape != (3, 3):
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        inl, R, t, mask2 = cv2.recoverPose(E, x_ref, x_cur, np.eye(3), mask=mask.copy())
+        good = mask2.reshape(-1) > 0
+        if inl < cfg.init_min_points:
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        R_cw, t_cw = R, t.reshape(3)          # the reference is the world: T_c_ref
+        X = self._triangulate(np.eye(3), np.zeros(3), R_cw, t_cw, x_ref, x_cur)
+        okX = good & self._check_points(X, np.eye(3), np.zeros(3), R_cw, t_cw, x_ref, x_cur)
+        if okX.sum() < cfg.init_min_points:
+            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        # the map: keyframe 0 (reference) and 1 (now), the translation between them of unit length
+        kf0 = self._new_keyframe(ref["t"], np.eye(3), np.zeros(3), ref["px"], ref["img"])
+        idx = np.flatnonzero(okX)
+        kf1 = self._new_keyframe(t_ns, R_cw, t_cw, self.trk_px[idx], image)
+        pids = np.full(n, -1, np.int64)
+        for j, i in enumerate(idx):
+            p = MapPoint(self._next_pt, X[i].copy())
+            self._next_pt += 1
+            p.obs[kf0.id] = x_ref[i]
+            p.obs[kf1.id] = x_cur[i]
+            self.points[p.id] = p
+            kf0.point_ids[self.trk_fi[i]] = p.id
+            kf1.point_ids[j] = p.id
+            pids[i] = p.id
+        self.trk_pid = pids
+        self._keep(okX)
+        self.trk_kf[:] = -1
+        self.trk_fi[:] = np.arange(len(self.trk_pid))
+        self._R_cw, self._t_cw = R_cw, t_cw
+        self._velocity = np.zeros(3)
+        self.ba_stats = local_ba(self.keyframes, self.points, [kf0.id, kf1.id], self.sigma)
+        self._after_keyframe(kf1, image)
+        self.state = VoState.TRACKING
+        self._ref = None
+        log.info("VO initialised at t = %.3f s: %d points, parallax %.1f px", t_ns * 1e-9, len(idx), parallax)
+        return self._result(t_ns, VoState.TRACKING, n, len(idx), len(idx) / n, float("nan"), kf1)
+
+    # ------------------------------------------------------------------ geometry helpers
+    def _rotate_pixels(self, px: np.ndarray, R_c1c0: np.ndarray) -> np.ndarray:
+        x = self.cam.undistort(px)
+        b = np.column_stack([x, np.ones(len(x))]) @ R_c1c0.T
+        front = b[:, 2] > 1e-3
+        out = px.copy()
+        if front.any():
+            out[front] = self.cam.project(b[front, :2] / b[front, 2:3])
+        return out
+
+    @staticmethod
+    def _triangulate(R0, t0, R1, t1, x0, x1) -> np.ndarray:
+        P0 = np.hstack([R0, t0.reshape(3, 1)])
+        P1 = np.hstack([R1, t1.reshape(3, 1)])
+        Xh = cv2.triangulatePoints(P0, P1, x0.T.astype(np.float64), x1.T.astype(np.float64))
+        return (Xh[:3] / Xh[3]).T
+
+    def _check_points(self, X, R0, t0, R1, t1, x0, x1) -> np.ndarray:
+        X0 = X @ R0.T + t0
+        X1 = X @ R1.T + t1
+        ok = (X0[:, 2] > 0) & (X1[:, 2] > 0) & np.all(np.isfinite(X), axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e0 = np.linalg.norm(X0[:, :2] / X0[:, 2:3] - x0, axis=1)
+            e1 = np.linalg.norm(X1[:, :2] / X1[:, 2:3] - x1, axis=1)
+            c0, c1 = -R0.T @ t0, -R1.T @ t1
+            d0, d1 = X - c0, X - c1
+            cosang = np.sum(d0 * d1, axis=1) / (np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1))
+        lim = 3.0 * self.sigma * 2.0
+        ok &= (e0 < lim) & (e1 < lim) & (cosang < math.cos(math.radians(self.cfg.min_parallax_deg)))
+        return ok
+
+    # ------------------------------------------------------------------ keyframes
+    def _new_keyframe(self, t_ns, R_cw, t_cw, px, image) -> Keyframe:
+        px = np.asarray(px, np.float32)
+        kf = Keyframe(self._next_kf, t_ns, R_cw.copy(), t_cw.copy(), px, self.cam.undistort(px),
+                      np.full(len(px), -1, np.int64), np.zeros((len(px), 32), np.uint8), np.zeros(len(px), bool))
+        self._next_kf += 1
+        self.keyframes[kf.id] = kf
+        self.keyframe_count += 1
+        if image is not None:
+            self._describe(kf, image, px)
+        return kf
+
+    def _describe(self, kf: Keyframe, image, px):
+        idx, desc = self.describer.describe(image, px)
+        kf.desc[idx] = desc
+        kf.has_desc[idx] = True
+
+    def _after_keyframe(self, kf: Keyframe, image):
+        """New candidates in the empty cells; bookkeeping."""
+        cfg = self.cfg
+        room = cfg.max_features - len(self.trk_px)
+        if room > 0:
+            new = self.detector.detect(image, occupied_px=self.trk_px, max_new=room)
+            if len(new):
+                base = len(kf.px)
+                xs = self.cam.undistort(new)
+                kf.px = np.vstack([kf.px, new])
+                kf.x = np.vstack([kf.x, xs])
+                kf.point_ids = np.concatenate([kf.point_ids, np.full(len(new), -1, np.int64)])
+                idx, desc = self.describer.describe(image, new)
+                d = np.zeros((len(new), 32), np.uint8)
+                h = np.zeros(len(new), bool)
+                d[idx], h[idx] = desc, True
+                kf.desc = np.vstack([kf.desc, d])
+                kf.has_desc = np.concatenate([kf.has_desc, h])
+                self.trk_px = np.vstack([self.trk_px, new]).astype(np.float32)
+                self.trk_pid = np.concatenate([self.trk_pid, np.full(len(new), -1, np.int64)])
+                self.trk_kf = np.concatenate([self.trk_kf, np.full(len(new), kf.id, np.int64)])
+                self.trk_fi = np.concatenate([self.trk_fi, base + np.arange(len(new), dtype=np.int64)])
+        self._last_kf = kf
+        self._since_kf = 0
+        self._kf_tracked = int((self.trk_pid >= 0).sum())
+        depths = [(kf.R_cw @ self.points[p].X + kf.t_cw)[2] for p in kf.point_ids if p >= 0 and p in self.points]
+        if depths:
+            self._depth = float(np.median(depths))
+
+    def _make_keyframe(self, t_ns, image) -> Keyframe:
+        cfg = self.cfg
+        n = len(self.trk_px)
+        kf = self._new_keyframe(t_ns, self._R_cw, self._t_cw, self.trk_px, image)
+        x_cur = kf.x
+        kf.point_ids[:] = self.trk_pid
+        for i in np.flatnonzero(self.trk_pid >= 0):
+            p = self.points.get(int(self.trk_pid[i]))
+            if p is not None:
+                p.obs[kf.id] = x_cur[i]
+        # triangulate candidates against their first keyframe
+        cand = np.flatnonzero(self.trk_pid < 0)
+        by_kf: dict[int, list[int]] = {}
+        for i in cand:
+            by_kf.setdefault(int(self.trk_kf[i]), []).append(int(i))
+        for k0, rows in by_kf.items():
+            kf0 = self.keyframes.get(k0)
+            if kf0 is None:
+                continue
+            rows = np.array(rows)
+            x0 = kf0.x[self.trk_fi[rows]]
+            x1 = x_cur[rows]
+            X = self._triangulate(kf0.R_cw, kf0.t_cw, kf.R_cw, kf.t_cw, x0, x1)
+            ok = self._check_points(X, kf0.R_cw, kf0.t_cw, kf.R_cw, kf.t_cw, x0, x1)
+            for i, Xi in zip(rows[ok], X[ok]):
+                p = MapPoint(self._next_pt, Xi.copy())
+                self._next_pt += 1
+                p.obs[k0] = kf0.x[self.trk_fi[i]]
+                p.obs[kf.id] = x_cur[i]
+                self.points[p.id] = p
+                kf0.point_ids[self.trk_fi[i]] = p.id
+                kf.point_ids[i] = p.id
+                self.trk_pid[i] = p.id
+        # every track now refers to this keyframe's features
+        self.trk_kf = np.where(self.trk_pid < 0, kf.id, -1).astype(np.int64)
+        self.trk_fi = np.arange(n, dtype=np.int64)
+        window = sorted(self.keyframes)[-cfg.window:]
+        self.ba_stats = local_ba(self.keyframes, self.points, window, self.sigma,
+                                 outlier_norm=4.0 * self.sigma)
+        self._prune_points()
+        self._R_cw, self._t_cw = kf.R_cw.copy(), kf.t_cw.copy()
+        self._after_keyframe(kf, image)
+        return kf
+
+    def _prune_points(self):
+        gone = [pid for pid, p in self.points.items() if len(p.obs) < 2]
+        for pid in gone:
+            del self.points[pid]
+        if gone:
+            dead = np.isin(self.trk_pid, np.array(gone, np.int64))
+            self._keep(~dead)
+
+    # ------------------------------------------------------------------ tracking
+    def _predict(self, R_c1c0):
+        R = self._R_cw if R_c1c0 is None else R_c1c0 @ self._R_cw
+        C = -self._R_cw.T @ self._t_cw + self._velocity
+        return R, -R @ C
+
+    def _track(self, t_ns, image, pyr, R_c1c0) -> VoResult:
+        cfg = self.cfg
+        R_pred, t_pred = self._predict(R_c1c0)
+        guess = self.trk_px.copy()
+        mp = self.trk_pid >= 0
+        if mp.any():
+            Xw = np.array([self.points[p].X for p in self.trk_pid[mp]])
+            Xc = Xw @ R_pred.T + t_pred
+            front = Xc[:, 2] > 1e-6
+            g = guess[mp]
+            g[front] = self.cam.project_points(Xc[front])
+            guess[mp] = g
+        if (~mp).any() and R_c1c0 is not None:
+            guess[~mp] = self._rotate_pixels(self.trk_px[~mp], R_c1c0)
+        p1, ok = track(self._prev_pyr, pyr, self.trk_px, guess)
+        ok &= self.cam.inside(p1)
+        self.trk_px = p1
+        self._keep(ok)
+        tracked = len(self.trk_px)
+        mp = self.trk_pid >= 0
+        n_mp = int(mp.sum())
+        if n_mp < cfg.min_inliers:
+            return self._lose(t_ns, tracked, f"{n_mp} map points tracked")
+        idx = np.flatnonzero(mp)
+        Xw = np.array([self.points[p].X for p in self.trk_pid[idx]])
+        x = self.cam.undistort(self.trk_px[idx])
+        pose = self._pnp(Xw, x, R_pred, t_pred)
+        if pose is None:
+            return self._lose(t_ns, tracked, "PnP failed")
+        R_cw, t_cw, inliers, rms, cov = pose
+        n_in = len(inliers)
+        ratio = n_in / len(idx)
+        C_new, C_old = -R_cw.T @ t_cw, -self._R_cw.T @ self._t_cw
+        jump = np.linalg.norm(C_new - C_old - self._velocity)
+        if n_in < cfg.min_inliers or ratio < cfg.min_inlier_ratio or jump > cfg.max_jump_depth_ratio * self._depth:
+            return self._lose(t_ns, tracked, f"{n_in} inliers ({ratio:.0%}), step {jump / self._depth:.2f} depth")
+        outl = np.ones(len(idx), bool)
+        outl[inliers] = False
+        keep = np.ones(len(self.trk_px), bool)
+        keep[idx[outl]] = False
+        self._keep(keep)
+        self._velocity = 0.5 * self._velocity + 0.5 * (C_new - C_old)
+        self._R_cw, self._t_cw = R_cw, t_cw
+        state = self.state = VoState.TRACKING
+        self._since_kf += 1
+        n_mp_now = int((self.trk_pid >= 0).sum())
+        moved = np.linalg.norm(C_new - self._last_kf.center) if self._last_kf is not None else 0.0
+        kf = None
+        if self._since_kf >= cfg.kf_min_frames and (
+                n_mp_now < cfg.kf_track_ratio * self._kf_tracked or moved > cfg.kf_distance_ratio * self._depth
+                or self._since_kf >= cfg.kf_max_frames):
+            kf = self._make_keyframe(t_ns, image)
+        return self._result(t_ns, state, tracked, n_in, ratio, rms, kf, cov)
+
+    def _pnp(self, Xw, x, R0, t0):
+        cfg = self.cfg
+        if len(Xw) < 6:
+            return None
+        rvec = _rodrigues(R0).reshape(3, 1)
+        tvec = t0.reshape(3, 1).astype(np.float64)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(Xw.astype(np.float64), x.astype(np.float64), np.eye(3), None,
+                                                 rvec.copy(), tvec.copy(), useExtrinsicGuess=True,
+                                                 iterationsCount=60, reprojectionError=cfg.pnp_threshold_px / self.cam.f,
+                                                 confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < 6:
+            return None
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].astype(np.float64), x[inl].astype(np.float64), np.eye(3), None,
+                                          rvec, tvec)
+        proj, J = cv2.projectPoints(Xw[inl].astype(np.float64), rvec, tvec, np.eye(3), None)
+        r = proj.reshape(-1, 2) - x[inl]
+        rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) * self.cam.f
+        J = J[:, :6]
+        var = max(float(np.mean(r * r)), self.sigma ** 2)
+        try:
+            cov = var * np.linalg.inv(J.T @ J)
+        except np.linalg.LinAlgError:
+            cov = None
+        R = cv2.Rodrigues(rvec)[0]
+        return R, tvec.reshape(3), inl, rms, cov
+
+    def _lose(self, t_ns, tracked, why: str) -> VoResult:
+        self.losses += 1
+        self.state = VoState.LOST
+        self._lost_frames = 0
+        log.info("VO lost at t = %.3f s: %s", t_ns * 1e-9, why)
+        return VoResult(t_ns, VoState.LOST, None, None, tracked=tracked)
+
+    # ------------------------------------------------------------------ relocalisation
+    def _relocalise(self, t_ns, image, pyr) -> VoResult:
+        cfg = self.cfg
+        self._lost_frames += 1
+        if self._lost_frames % cfg.reloc_every:
+            return VoResult(t_ns, VoState.LOST, None, None)
+        px, desc = self.describer.detect_and_describe(image)
+        if len(px) < cfg.reloc_min_inliers:
+            return VoResult(t_ns, VoState.LOST, None, None, tracked=len(px))
+        x = self.cam.undistort(px)
+        ids = sorted(self.keyframes)
+        last_c = -self._R_cw.T @ self._t_cw
+        near = sorted(ids, key=lambda k: np.linalg.norm(self.keyframes[k].center - last_c))[:4]
+        tried = list(dict.fromkeys(list(reversed(ids[-cfg.reloc_keyframes:])) + near))
+        best = None
+        for k in tried:
+            kf = self.keyframes[k]
+            sel = np.flatnonzero(kf.has_desc & (kf.point_ids >= 0))
+            sel = np.array([i for i in sel if int(kf.point_ids[i]) in self.points], np.int64)
+            if len(sel) < cfg.reloc_min_inliers:
+                continue
+            m = self.describer.match(desc, kf.desc[sel])
+            if len(m) < cfg.reloc_min_inliers:
+                continue
+            q, tr = m[:, 0], sel[m[:, 1]]
+            # one map point per query feature; one query per map point
+            _, uq = np.unique(kf.point_ids[tr], return_index=True)
+            q, tr = q[uq], tr[uq]
+            Xw = np.array([self.points[int(p)].X for p in kf.point_ids[tr]])
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(Xw, x[q].astype(np.float64), np.eye(3), None,
+                                                     iterationsCount=200,
+                                                     reprojectionError=2.5 / self.cam.f, confidence=0.999,
+                                                     flags=cv2.SOLVEPNP_AP3P)
+            if not ok or inl is None or len(inl) < cfg.reloc_min_inliers:
+                continue
+            inl = inl.reshape(-1)
+            if best is None or len(inl) > len(best[3]):
+                best = (rvec, tvec, (q, tr, Xw), inl, k)
+        if best is None:
+            return VoResult(t_ns, VoState.LOST, None, None, tracked=len(px))
+        rvec, tvec, (q, tr, Xw), inl, k = best
+        rvec, tvec = cv2.solvePnPRefineLM(Xw[inl], x[q][inl].astype(np.float64), np.eye(3), None, rvec, tvec)
+        R_cw = cv2.Rodrigues(rvec)[0]
+        t_cw = tvec.reshape(3)
+        kf = self.keyframes[k]
+        self.trk_px = px[q][inl].astype(np.float32)
+        self.trk_pid = kf.point_ids[tr][inl].astype(np.int64)
+        self.trk_kf = np.full(len(inl), -1, np.int64)
+        self.trk_fi = np.arange(len(inl), dtype=np.int64)
+        self._R_cw, self._t_cw = R_cw, t_cw
+        self._velocity = np.zeros(3)
+        self.relocalisations += 1
+        self.state = VoState.RELOCALISED
+        self._since_kf = 0
+        self._kf_tracked = len(inl)
+        self._last_kf = kf
+        log.info("VO relocalised at t = %.3f s against keyframe %d: %d inliers", t_ns * 1e-9, k, len(inl))
+        # candidates for the next keyframe
+        return self._result(t_ns, VoState.RELOCALISED, len(px), len(inl), len(inl) / len(q), float("nan"), None)
+
+    # ------------------------------------------------------------------ output
+    def _result(self, t_ns, state, tracked, inliers, ratio, rms, kf, cov=None) -> VoResult:
+        T = np.eye(4)
+        T[:3, :3] = self._R_cw.T
+        T[:3, 3] = -self._R_cw.T @ self._t_cw
+        return VoResult(t_ns, state, T, cov, tracked=tracked, inliers=inliers, inlier_ratio=float(ratio),
+                        reproj_px=rms, keyframe=kf is not None, keyframe_id=None if kf is None else kf.id)
+
+    def summary(self) -> dict:
+        return {"frames": self.frames, "keyframes": self.keyframe_count, "map_points": len(self.points),
+                "losses": self.losses, "relocalisations": self.relocalisations, "state": self.state.value}

@@ -1,9 +1,9 @@
 """Local windowed bundle adjustment with GTSAM (Levenberg-Marquardt, Huber-robust reprojection).
 
-The window is the newest keyframes; its two oldest are held fixed, and so is every older
-keyframe that also observes the window's points (their observations still count). That
-fixes the gauge and the scale, and keeps the problem the same size whatever the length of
-the flight: the paper's change to PTAM (a bounded local BA instead of a growing global one).
+The window is the newest keyframes; its two oldest are held fixed, which fixes the gauge and
+the scale. The problem holds the window's observations of the points seen at least twice in
+it (at most `max_points` of them), so it stays the same size whatever the length of the
+flight: the paper's change to PTAM (a bounded local BA instead of a growing global one).
 Observations are ideal normalised coordinates, so the calibration is the identity.
 """
 from __future__ import annotations
@@ -34,18 +34,19 @@ def _pose(kf) -> gtsam.Pose3:
 
 
 def local_ba(keyframes: dict, points: dict, window: list[int], sigma_norm: float, *,
-             max_iterations: int = 8, outlier_norm: float | None = None) -> BaStats:
+             max_iterations: int = 5, outlier_norm: float | None = None, max_points: int = 400) -> BaStats:
     """Optimise the poses of `window` (keyframe ids, oldest first; the two oldest fixed) and the
     points they observe, in place. Observations further than outlier_norm (normalised units)
     from their projection afterwards are removed from their points; returns the figures."""
     st = BaStats()
     win = set(window)
     fixed = set(window[:2])
-    pts = [p for p in points.values() if sum(k in win for k in p.obs) >= 1 and len(p.obs) >= 2]
+    # the window's points and the window's observations of them: bounded whatever the map's size
+    pts = [p for p in points.values() if sum(k in win for k in p.obs) >= 2]
+    if len(pts) > max_points:
+        pts.sort(key=lambda p: -sum(k in win for k in p.obs))
+        pts = pts[:max_points]
     involved = set(win)
-    for p in pts:
-        involved.update(p.obs)
-    fixed |= involved - win
     if len(involved - fixed) == 0 and not pts:
         return st
     graph = gtsam.NonlinearFactorGraph()
@@ -61,13 +62,15 @@ def local_ba(keyframes: dict, points: dict, window: list[int], sigma_norm: float
     for p in pts:
         values.insert(L(p.id), gtsam.Point3(*p.X))
         for k, x in p.obs.items():
+            if k not in win:
+                continue
             graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(float(x[0]), float(x[1])), noise, X(k),
                                                           L(p.id), _K))
             st.observations += 1
     st.keyframes, st.fixed, st.points = len(involved), len(fixed), len(pts)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-4)
+    params.setRelativeErrorTol(1e-3)
     try:
         st.error_before = graph.error(values)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -84,7 +87,7 @@ def local_ba(keyframes: dict, points: dict, window: list[int], sigma_norm: float
         p.X = np.asarray(result.atPoint3(L(p.id)), dtype=float)
     if outlier_norm is not None:
         for p in pts:
-            for k in list(p.obs):
+            for k in [k for k in p.obs if k in win]:
                 kf = keyframes[k]
                 Xc = kf.R_cw @ p.X + kf.t_cw
                 if Xc[2] <= 0 or np.hypot(*(Xc[:2] / Xc[2] - p.obs[k])) > outlier_norm:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-LK_WIN = (21, 21)
+LK_WIN = (15, 15)
 LK_LEVELS = 3
 LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
@@ -91,6 +91,12 @@ class CornerDetector:
         return pts[keep]
 
 
+    def detect_all(self, img: np.ndarray) -> np.ndarray:
+        """Every FAST corner (no grid), for searching near predicted positions."""
+        kps = self.fast.detect(img, None)
+        return np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+
+
 def pyramid(img: np.ndarray):
     """What `track` takes for an image. OpenCV 5's Python binding of calcOpticalFlowPyrLK does
     not take a pre-built pyramid (a list), so this is the image; LK builds its pyramids."""
@@ -116,6 +122,25 @@ def track(prev_pyr, next_pyr, pts: np.ndarray, guess: np.ndarray | None = None,
     return p1, ok
 
 
+_R_IC = 9                                    # ORB's half patch at patchSize 19
+_YY, _XX = np.mgrid[-_R_IC:_R_IC + 1, -_R_IC:_R_IC + 1]
+_DISC = (_XX ** 2 + _YY ** 2) <= _R_IC ** 2
+
+
+def ic_angles(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Intensity-centroid orientation (Rosin; ORB) of a disc around each point, in degrees."""
+    h, w = img.shape
+    c = np.rint(pts).astype(np.int64)
+    c[:, 0] = np.clip(c[:, 0], _R_IC, w - _R_IC - 1)
+    c[:, 1] = np.clip(c[:, 1], _R_IC, h - _R_IC - 1)
+    rows = c[:, 1, None, None] + _YY[None]
+    cols = c[:, 0, None, None] + _XX[None]
+    patch = img[rows, cols].astype(np.float32) * _DISC[None]
+    m10 = np.einsum("kij,ij->k", patch, _XX.astype(np.float32))
+    m01 = np.einsum("kij,ij->k", patch, _YY.astype(np.float32))
+    return np.degrees(np.arctan2(m01, m10)) % 360.0
+
+
 class Describer:
     """ORB descriptors at given points (for relocalisation), and ORB detection on a lost frame."""
 
@@ -125,10 +150,13 @@ class Describer:
         self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     def describe(self, img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(indices into pts that got a descriptor, descriptors (M, 32) uint8)."""
+        """(indices into pts that got a descriptor, descriptors (M, 32) uint8). ORB's compute() on
+        given key points keeps their angle, so the intensity-centroid orientation is computed
+        here (as ORB's detector does), which makes the descriptors rotation invariant."""
         if len(pts) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-        kps = [cv2.KeyPoint(float(x), float(y), 19.0, -1, 0, 0, i) for i, (x, y) in enumerate(pts)]
+        ang = ic_angles(img, pts)
+        kps = [cv2.KeyPoint(float(x), float(y), 19.0, float(a), 0, 0, i) for i, ((x, y), a) in enumerate(zip(pts, ang))]
         kps, desc = self.orb.compute(img, kps)
         if desc is None or not kps:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)

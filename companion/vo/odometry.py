@@ -52,24 +52,28 @@ class VoState(enum.Enum):
 
 @dataclass
 class VoConfig:
-    max_features: int = 220           # tracked per frame at most (map points + candidates)
-    cell_px: int = 28                 # one corner per cell
+    max_features: int = 250           # tracked per frame at most (map points + candidates)
+    cell_px: int = 24                 # one corner per cell
     fast_threshold: int = 12
     init_parallax_px: float = 18.0    # median rotation-compensated flow before two-view initialisation
     init_min_points: int = 60
-    min_inliers: int = 25             # fewer: lost
+    min_inliers: int = 15             # fewer: lost
     min_inlier_ratio: float = 0.4
     pnp_threshold_px: float = 2.0
     kf_track_ratio: float = 0.6       # keyframe when tracked map points < this x those at the last keyframe
     kf_distance_ratio: float = 0.12   # ... or the camera moved this fraction of the median scene depth
     kf_min_frames: int = 3
     kf_max_frames: int = 60
-    window: int = 6                   # keyframes in the local bundle adjustment
+    window: int = 5                   # keyframes in the local bundle adjustment
     min_parallax_deg: float = 1.0     # triangulation
     max_jump_depth_ratio: float = 0.5  # a pose step larger than this x scene depth between frames: lost
-    reloc_keyframes: int = 12         # newest keyframes tried first when relocalising (plus the nearest)
-    reloc_min_inliers: int = 30
-    reloc_every: int = 1              # frames between relocalisation attempts while lost
+    reloc_keyframes: int = 4          # newest keyframes tried when relocalising (plus the 4 nearest the last pose)
+    reloc_min_inliers: int = 20
+    reloc_min_ratio: float = 0.4      # inliers / descriptor matches
+    reloc_every: int = 2              # frames between relocalisation attempts while lost
+    reacquire_radius_px: float = 8.0  # map points found again near their projection at a keyframe
+    reacquire_max_hamming: int = 40
+    reacquire_ratio: float = 0.8      # best / second-best Hamming distance among the corners near it
     sigma_px: float = 1.0             # measurement noise for BA and the covariance
 
 
@@ -95,6 +99,7 @@ class MapPoint:
     id: int
     X: np.ndarray                     # world
     obs: dict = field(default_factory=dict)     # keyframe id -> normalised observation (2,)
+    desc: np.ndarray | None = None    # ORB descriptor (32,) from a keyframe that saw it, for finding it again
 
 
 @dataclass
@@ -116,6 +121,9 @@ class VoResult:
         if self.T_wc is None:
             return 0.0
         return float(min(1.0, self.inliers / 100.0) * self.inlier_ratio)
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
 
 
 def _rodrigues(R: np.ndarray) -> np.ndarray:
@@ -265,6 +273,8 @@ class VisualOdometry:
         for j, i in enumerate(idx):
             p = MapPoint(self._next_pt, X[i].copy())
             self._next_pt += 1
+            fi = self.trk_fi[i]
+            p.desc = kf0.desc[fi] if kf0.has_desc[fi] else (kf1.desc[j] if kf1.has_desc[j] else None)
             p.obs[kf0.id] = x_ref[i]
             p.obs[kf1.id] = x_cur[i]
             self.points[p.id] = p
@@ -354,12 +364,93 @@ class VisualOdometry:
                 self.trk_pid = np.concatenate([self.trk_pid, np.full(len(new), -1, np.int64)])
                 self.trk_kf = np.concatenate([self.trk_kf, np.full(len(new), kf.id, np.int64)])
                 self.trk_fi = np.concatenate([self.trk_fi, base + np.arange(len(new), dtype=np.int64)])
+        self._reacquire(kf, image)
         self._last_kf = kf
         self._since_kf = 0
         self._kf_tracked = int((self.trk_pid >= 0).sum())
         depths = [(kf.R_cw @ self.points[p].X + kf.t_cw)[2] for p in kf.point_ids if p >= 0 and p in self.points]
         if depths:
             self._depth = float(np.median(depths))
+
+    def _reacquire(self, kf: Keyframe, image) -> int:
+        """Search by projection: map points of the recent keyframes that are not tracked are
+        projected into the keyframe and matched (ORB, rotation invariant) to FAST corners near
+        their projection; each match becomes a tracked map point and an observation. Returns
+        the number found."""
+        cfg = self.cfg
+        recent = set(sorted(self.keyframes)[-2 * cfg.window:])
+        tracked = set(self.trk_pid[self.trk_pid >= 0].tolist())
+        cand = [p for p in self.points.values()
+                if p.desc is not None and p.id not in tracked and not recent.isdisjoint(p.obs)]
+        if not cand:
+            return 0
+        Xc = np.array([p.X for p in cand]) @ kf.R_cw.T + kf.t_cw
+        idx = np.flatnonzero(Xc[:, 2] > 1e-6)
+        if len(idx) == 0:
+            return 0
+        uv = self.cam.project_points(Xc[idx])
+        vis = self.cam.inside(uv, border=12)
+        idx, uv = idx[vis], uv[vis]
+        if len(idx) == 0:
+            return 0
+        corners = self.detector.detect_all(image)
+        if len(corners) == 0:
+            return 0
+        r2 = cfg.reacquire_radius_px ** 2
+        d2 = np.sum((uv[:, None, :] - corners[None, :, :]) ** 2, axis=2)
+        pi, pj = np.nonzero(d2 < r2)
+        if len(pi) == 0:
+            return 0
+        need = np.unique(pj)
+        got, desc = self.describer.describe(image, corners[need])
+        row = np.full(len(corners), -1, np.int64)
+        row[need[got]] = np.arange(len(got))
+        keep = row[pj] >= 0
+        pi, pj = pi[keep], pj[keep]
+        if len(pi) == 0:
+            return 0
+        pdesc = np.array([cand[i].desc for i in idx[pi]])
+        ham = _POPCOUNT[np.bitwise_xor(pdesc, desc[row[pj]])].sum(axis=1)
+        # distinctive: the best corner near a point clearly better than the second best
+        best = np.full(len(idx), 1 << 30)
+        second = np.full(len(idx), 1 << 30)
+        for i, hm in zip(pi, ham):
+            if hm < best[i]:
+                best[i], second[i] = hm, best[i]
+            elif hm < second[i]:
+                second[i] = hm
+        distinct = ham <= cfg.reacquire_ratio * second[pi]
+        order = np.lexsort((d2[pi, pj], ham))
+        order = order[distinct[order]]
+        used_p, used_j = set(), set()
+        found = []
+        for k in order:
+            if ham[k] > cfg.reacquire_max_hamming:
+                break
+            i, j = int(pi[k]), int(pj[k])
+            if i in used_p or j in used_j:
+                continue
+            used_p.add(i)
+            used_j.add(j)
+            found.append((cand[idx[i]].id, j, row[j]))
+        if not found:
+            return 0
+        pids = np.array([f[0] for f in found], np.int64)
+        px = corners[[f[1] for f in found]]
+        xs = self.cam.undistort(px)
+        base = len(kf.px)
+        kf.px = np.vstack([kf.px, px])
+        kf.x = np.vstack([kf.x, xs])
+        kf.point_ids = np.concatenate([kf.point_ids, pids])
+        kf.desc = np.vstack([kf.desc, desc[[f[2] for f in found]]])
+        kf.has_desc = np.concatenate([kf.has_desc, np.ones(len(found), bool)])
+        for pid, x in zip(pids, xs):
+            self.points[int(pid)].obs[kf.id] = x
+        self.trk_px = np.vstack([self.trk_px, px]).astype(np.float32)
+        self.trk_pid = np.concatenate([self.trk_pid, pids])
+        self.trk_kf = np.concatenate([self.trk_kf, np.full(len(found), -1, np.int64)])
+        self.trk_fi = np.concatenate([self.trk_fi, base + np.arange(len(found), dtype=np.int64)])
+        return len(found)
 
     def _make_keyframe(self, t_ns, image) -> Keyframe:
         cfg = self.cfg
@@ -388,6 +479,8 @@ class VisualOdometry:
             for i, Xi in zip(rows[ok], X[ok]):
                 p = MapPoint(self._next_pt, Xi.copy())
                 self._next_pt += 1
+                fi = self.trk_fi[i]
+                p.desc = kf0.desc[fi] if kf0.has_desc[fi] else (kf.desc[i] if kf.has_desc[i] else None)
                 p.obs[k0] = kf0.x[self.trk_fi[i]]
                 p.obs[kf.id] = x_cur[i]
                 self.points[p.id] = p
@@ -535,12 +628,14 @@ class VisualOdometry:
             # one map point per query feature; one query per map point
             _, uq = np.unique(kf.point_ids[tr], return_index=True)
             q, tr = q[uq], tr[uq]
+            if len(q) < cfg.reloc_min_inliers:
+                continue
             Xw = np.array([self.points[int(p)].X for p in kf.point_ids[tr]])
             ok, rvec, tvec, inl = cv2.solvePnPRansac(Xw, x[q].astype(np.float64), np.eye(3), None,
                                                      iterationsCount=200,
                                                      reprojectionError=2.5 / self.cam.f, confidence=0.999,
                                                      flags=cv2.SOLVEPNP_AP3P)
-            if not ok or inl is None or len(inl) < cfg.reloc_min_inliers:
+            if not ok or inl is None or len(inl) < max(cfg.reloc_min_inliers, cfg.reloc_min_ratio * len(q)):
                 continue
             inl = inl.reshape(-1)
             if best is None or len(inl) > len(best[3]):

@@ -1155,8 +1155,11 @@ TARP_DN, GLARE_DN = 128, 255
 
 
 def add_hazards(world: World) -> World:
-    """The world with the tarpaulin and the glare sheet painted on its ground (heights unchanged)."""
+    """The world with the tarpaulin and the glare sheet laid on its ground: each patch flattened
+    to the ground under it (the 5th percentile of its heights, so no bush pokes through) and
+    painted one value."""
     tex = world.texture.copy()
+    h = world.height_m.copy()
     for (n_lo, n_hi), (e_lo, e_hi) in (TARP_NED, GLARE_NED):
         r0, r1 = (int(round((x - world.north0_m) / world.m_per_px)) for x in (n_lo, n_hi))
         c0, c1 = (int(round((x - world.east0_m) / world.m_per_px)) for x in (e_lo, e_hi))
@@ -1167,7 +1170,8 @@ def add_hazards(world: World) -> World:
         r0, r1 = (int(round((x - world.north0_m) / world.m_per_px)) for x in (n_lo, n_hi))
         c0, c1 = (int(round((x - world.east0_m) / world.m_per_px)) for x in (e_lo, e_hi))
         tex[r0:r1 + 1, c0:c1 + 1] = value
-    return World(height_m=world.height_m, texture=tex, m_per_px=world.m_per_px, north0_m=world.north0_m,
+        h[r0:r1 + 1, c0:c1 + 1] = np.percentile(h[r0:r1 + 1, c0:c1 + 1], 5)
+    return World(height_m=h, texture=tex, m_per_px=world.m_per_px, north0_m=world.north0_m,
                  east0_m=world.east0_m)
 
 

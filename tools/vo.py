@@ -23,6 +23,7 @@ from common.rotations import dcm_to_quat
 class VoRun:
     results: list = field(default_factory=list)
     frame_s: list = field(default_factory=list)       # wall time per frame (processing only, no image I/O)
+    frame_cpu_s: list = field(default_factory=list)   # CPU time of the process per frame (the same span)
     summary: dict = field(default_factory=dict)
 
 
@@ -56,9 +57,10 @@ def run_vo(folder: str | Path, camera: str = "cam0", max_frames: int | None = No
         if img.ndim == 3:
             import cv2
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         res = vo.process(t_ns, img, imu_t, gyro)
         run.frame_s.append(time.perf_counter() - w0)
+        run.frame_cpu_s.append(time.process_time() - c0)
         run.results.append(res)
         if progress is not None:
             progress(k + 1, len(frames), res)

@@ -1,9 +1,10 @@
 """Local windowed bundle adjustment with GTSAM (Levenberg-Marquardt, Huber-robust reprojection).
 
 The window is the newest keyframes; its two oldest are held fixed, which fixes the gauge and
-the scale. The problem holds the window's observations of the points seen at least twice in
-it (at most `max_points` of them), so it stays the same size whatever the length of the
-flight: the paper's change to PTAM (a bounded local BA instead of a growing global one).
+the scale. The problem holds the points seen at least twice in the window (at most
+`max_points`), their observations there and in up to two older keyframes (fixed poses, so
+the window's scale stays tied to the map behind it). It stays the same size whatever the
+length of the flight: the paper's change to PTAM (a bounded local BA, not a global one).
 Observations are ideal normalised coordinates, so the calibration is the identity.
 """
 from __future__ import annotations
@@ -34,19 +35,28 @@ def _pose(kf) -> gtsam.Pose3:
 
 
 def local_ba(keyframes: dict, points: dict, window: list[int], sigma_norm: float, *,
-             max_iterations: int = 5, outlier_norm: float | None = None, max_points: int = 400) -> BaStats:
+             max_iterations: int = 5, outlier_norm: float | None = None, max_points: int = 400,
+             older: int = 2) -> BaStats:
     """Optimise the poses of `window` (keyframe ids, oldest first; the two oldest fixed) and the
     points they observe, in place. Observations further than outlier_norm (normalised units)
     from their projection afterwards are removed from their points; returns the figures."""
     st = BaStats()
     win = set(window)
     fixed = set(window[:2])
-    # the window's points and the window's observations of them: bounded whatever the map's size
+    # the window's points; their observations in the window, and in up to `older` keyframes
+    # before it (held fixed: they tie the window's scale to the map behind it); bounded
     pts = [p for p in points.values() if sum(k in win for k in p.obs) >= 2]
     if len(pts) > max_points:
         pts.sort(key=lambda p: -sum(k in win for k in p.obs))
         pts = pts[:max_points]
+    use: dict[int, list[int]] = {}
     involved = set(win)
+    for p in pts:
+        ks = [k for k in p.obs if k in win]
+        old = sorted((k for k in p.obs if k not in win and k in keyframes), reverse=True)[:older]
+        use[p.id] = ks + old
+        involved.update(old)
+    fixed |= involved - win
     if len(involved - fixed) == 0 and not pts:
         return st
     graph = gtsam.NonlinearFactorGraph()
@@ -61,9 +71,8 @@ def local_ba(keyframes: dict, points: dict, window: list[int], sigma_norm: float
                                            gtsam.noiseModel.Isotropic.Sigma(2, sigma_norm))
     for p in pts:
         values.insert(L(p.id), gtsam.Point3(*p.X))
-        for k, x in p.obs.items():
-            if k not in win:
-                continue
+        for k in use[p.id]:
+            x = p.obs[k]
             graph.add(gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(float(x[0]), float(x[1])), noise, X(k),
                                                           L(p.id), _K))
             st.observations += 1

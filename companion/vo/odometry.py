@@ -63,9 +63,12 @@ class VoConfig:
     kf_track_ratio: float = 0.6       # keyframe when tracked map points < this x those at the last keyframe
     kf_distance_ratio: float = 0.12   # ... or the camera moved this fraction of the median scene depth
     kf_min_frames: int = 3
+    kf_min_map_points: int = 100      # ... or fewer map points than this are tracked
+    min_new_corners: int = 40         # room made at a keyframe (oldest candidates dropped) for new corners
+    candidate_max_keyframes: int = 8  # a candidate not triangulated against a keyframe this old is dropped
     kf_max_frames: int = 60
     window: int = 5                   # keyframes in the local bundle adjustment
-    min_parallax_deg: float = 1.0     # triangulation
+    min_parallax_deg: float = 2.0     # triangulation (candidates wait for it, keeping their first keyframe)
     max_jump_depth_ratio: float = 0.5  # a pose step larger than this x scene depth between frames: lost
     reloc_keyframes: int = 4          # newest keyframes tried when relocalising (plus the 4 nearest the last pose)
     reloc_min_inliers: int = 20
@@ -288,11 +291,12 @@ class VisualOdometry:
         self._R_cw, self._t_cw = R_cw, t_cw
         self._velocity = np.zeros(3)
         self.ba_stats = local_ba(self.keyframes, self.points, [kf0.id, kf1.id], self.sigma)
+        rms, cov = self._pose_cov(np.array([self.points[p].X for p in pids[okX]]), x_cur[okX], R_cw, t_cw)
         self._after_keyframe(kf1, image)
         self.state = VoState.TRACKING
         self._ref = None
         log.info("VO initialised at t = %.3f s: %d points, parallax %.1f px", t_ns * 1e-9, len(idx), parallax)
-        return self._result(t_ns, VoState.TRACKING, n, len(idx), len(idx) / n, float("nan"), kf1)
+        return self._result(t_ns, VoState.TRACKING, n, len(idx), len(idx) / n, rms, kf1, cov)
 
     # ------------------------------------------------------------------ geometry helpers
     def _rotate_pixels(self, px: np.ndarray, R_c1c0: np.ndarray) -> np.ndarray:
@@ -346,6 +350,13 @@ class VisualOdometry:
         """New candidates in the empty cells; bookkeeping."""
         cfg = self.cfg
         room = cfg.max_features - len(self.trk_px)
+        if room < cfg.min_new_corners:               # make room: drop the oldest candidates
+            cand = np.flatnonzero(self.trk_pid < 0)
+            drop = cand[np.argsort(self.trk_kf[cand], kind="stable")[:cfg.min_new_corners - room]]
+            keep = np.ones(len(self.trk_px), bool)
+            keep[drop] = False
+            self._keep(keep)
+            room = cfg.max_features - len(self.trk_px)
         if room > 0:
             new = self.detector.detect(image, occupied_px=self.trk_px, max_new=room)
             if len(new):
@@ -487,12 +498,22 @@ class VisualOdometry:
                 kf0.point_ids[self.trk_fi[i]] = p.id
                 kf.point_ids[i] = p.id
                 self.trk_pid[i] = p.id
-        # every track now refers to this keyframe's features
-        self.trk_kf = np.where(self.trk_pid < 0, kf.id, -1).astype(np.int64)
-        self.trk_fi = np.arange(n, dtype=np.int64)
+        # candidates keep their first keyframe (the longest baseline for the next try); map
+        # points refer to this keyframe's features; candidates too old to triangulate go
+        self.trk_kf = np.where(self.trk_pid < 0, self.trk_kf, -1).astype(np.int64)
+        self.trk_fi = np.where(self.trk_pid < 0, self.trk_fi, np.arange(n)).astype(np.int64)
+        stale = (self.trk_pid < 0) & (self.trk_kf >= 0) & (self.trk_kf < kf.id - cfg.candidate_max_keyframes)
+        if stale.any():
+            self._keep(~stale)
+            kf.px, kf.x, kf.point_ids = kf.px[~stale], kf.x[~stale], kf.point_ids[~stale]
+            kf.desc, kf.has_desc = kf.desc[~stale], kf.has_desc[~stale]
+            self.trk_fi = np.where(self.trk_pid < 0, self.trk_fi, np.arange(len(self.trk_pid))).astype(np.int64)
         window = sorted(self.keyframes)[-cfg.window:]
-        self.ba_stats = local_ba(self.keyframes, self.points, window, self.sigma,
-                                 outlier_norm=4.0 * self.sigma)
+        centres = np.array([self.keyframes[k].center for k in window])
+        if np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)) > 0.05 * self._depth:
+            # (a window without baseline, e.g. turning on the spot, says nothing of structure or scale)
+            self.ba_stats = local_ba(self.keyframes, self.points, window, self.sigma,
+                                     outlier_norm=4.0 * self.sigma)
         self._prune_points()
         self._R_cw, self._t_cw = kf.R_cw.copy(), kf.t_cw.copy()
         self._after_keyframe(kf, image)
@@ -562,6 +583,7 @@ class VisualOdometry:
         kf = None
         if self._since_kf >= cfg.kf_min_frames and (
                 n_mp_now < cfg.kf_track_ratio * self._kf_tracked or moved > cfg.kf_distance_ratio * self._depth
+                or (n_mp_now < cfg.kf_min_map_points and (moved > 0.03 * self._depth or self._since_kf >= 10))
                 or self._since_kf >= cfg.kf_max_frames):
             kf = self._make_keyframe(t_ns, image)
         return self._result(t_ns, state, tracked, n_in, ratio, rms, kf, cov)
@@ -581,8 +603,15 @@ class VisualOdometry:
         inl = inl.reshape(-1)
         rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].astype(np.float64), x[inl].astype(np.float64), np.eye(3), None,
                                           rvec, tvec)
-        proj, J = cv2.projectPoints(Xw[inl].astype(np.float64), rvec, tvec, np.eye(3), None)
-        r = proj.reshape(-1, 2) - x[inl]
+        R = cv2.Rodrigues(rvec)[0]
+        rms, cov = self._pose_cov(Xw[inl], x[inl], R, tvec.reshape(3))
+        return R, tvec.reshape(3), inl, rms, cov
+
+    def _pose_cov(self, Xw, x, R_cw, t_cw):
+        """(RMS reprojection error in px, 6x6 covariance of (rvec, tvec) of T_cw: sigma^2 (J^T J)^-1)."""
+        rvec = _rodrigues(R_cw)
+        proj, J = cv2.projectPoints(np.asarray(Xw, np.float64), rvec, np.asarray(t_cw, np.float64), np.eye(3), None)
+        r = proj.reshape(-1, 2) - x
         rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) * self.cam.f
         J = J[:, :6]
         var = max(float(np.mean(r * r)), self.sigma ** 2)
@@ -590,8 +619,7 @@ class VisualOdometry:
             cov = var * np.linalg.inv(J.T @ J)
         except np.linalg.LinAlgError:
             cov = None
-        R = cv2.Rodrigues(rvec)[0]
-        return R, tvec.reshape(3), inl, rms, cov
+        return rms, cov
 
     def _lose(self, t_ns, tracked, why: str) -> VoResult:
         self.losses += 1
@@ -659,8 +687,8 @@ class VisualOdometry:
         self._kf_tracked = len(inl)
         self._last_kf = kf
         log.info("VO relocalised at t = %.3f s against keyframe %d: %d inliers", t_ns * 1e-9, k, len(inl))
-        # candidates for the next keyframe
-        return self._result(t_ns, VoState.RELOCALISED, len(px), len(inl), len(inl) / len(q), float("nan"), None)
+        rms, cov = self._pose_cov(Xw[inl], x[q][inl], R_cw, t_cw)
+        return self._result(t_ns, VoState.RELOCALISED, len(px), len(inl), len(inl) / len(q), rms, None, cov)
 
     # ------------------------------------------------------------------ output
     def _result(self, t_ns, state, tracked, inliers, ratio, rms, kf, cov=None) -> VoResult:

@@ -266,6 +266,21 @@ def cmd_vo(args) -> int:
     return run(args)
 
 
+# --------------------------------------------------------------------------- fly
+def cmd_fly(args) -> int:
+    from tools.fly import FlyOptions, fly, summary_line
+
+    sc = _load_scenario(args) if args.scenario else None
+    opts = FlyOptions(nav=args.nav, controller=args.controller, trajectory=args.trajectory,
+                      seed=args.seed if args.seed is not None else 1, duration_s=args.duration,
+                      budget_ms=args.budget_ms, scenario=sc)
+    out = Path(args.out)
+    r = fly(out, opts)
+    print(summary_line(r))
+    print(f"run folder: {out}")
+    return 0
+
+
 # --------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sfly", description="sfly-hil: hardware-in-the-loop stack for micro helicopters")
@@ -327,6 +342,18 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--no-gyro", action="store_true", help="do not use imu0's gyro for the rotation prior")
     o.add_argument("--quiet", action="store_true", help="no progress bar")
     o.set_defaults(func=cmd_vo)
+
+    f = sub.add_parser("fly", help="follow a trajectory with the companion's position controller (NMPC or PID)")
+    f.add_argument("--nav", default="mocap", help="navigation source: mocap (vision: not yet available)")
+    f.add_argument("--controller", default="mpc", help="mpc (NMPC, PID fallback) or pid")
+    f.add_argument("--trajectory", default="figure8",
+                   help="figure8, or a file: .plan / .waypoints (QGroundControl mission) or .csv (north, east, down)")
+    f.add_argument("--out", required=True, help="run folder to write")
+    f.add_argument("--seed", type=int, help="sensor noise seed (default 1)")
+    f.add_argument("--duration", type=float, help="simulated seconds (default: take-off, the trajectory, landing)")
+    f.add_argument("--budget-ms", type=float, default=10.0, help="MPC step budget before the PID flies it (default 10)")
+    f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
+    f.set_defaults(func=cmd_fly)
 
     from tools import params_cli
     params_cli.register(sub)

@@ -192,3 +192,64 @@ def plot_flight(record: VehicleRecord, path: Path, *, events: Sequence[tuple[flo
     fig.savefig(path, format="png", dpi=DPI)
     fig.clear()
     return path
+
+
+def plot_tracking(path: Path, node, truth: np.ndarray, results: Mapping | None = None) -> Path:
+    """Reference against ground truth while the companion followed it (paper Fig. 11): the
+    path seen from above, north / east / altitude over time, the error norm, and the commanded
+    tilt with the steps the fallback flew marked. `node` is a companion OffboardControlNode."""
+    path = Path(path)
+    fig = Figure(figsize=(11.0, 8.0), dpi=DPI)
+    FigureCanvasAgg(fig)
+    gs = fig.add_gridspec(3, 2, width_ratios=(1.0, 1.4))
+    ax_xy = fig.add_subplot(gs[:, 0])
+    ax_p = fig.add_subplot(gs[0, 1])
+    ax_e = fig.add_subplot(gs[1, 1], sharex=ax_p)
+    ax_t = fig.add_subplot(gs[2, 1], sharex=ax_p)
+    rows = node.rows
+    if not rows or not len(truth):
+        for ax in (ax_xy, ax_p, ax_e, ax_t):
+            _no_data(ax)
+    else:
+        t = np.array([r.t_s for r in rows])
+        ref = np.array([r.p_ref for r in rows])
+        win = (truth[:, 0] >= t[0]) & (truth[:, 0] <= t[-1])
+        tt, pt = truth[win, 0], truth[win, 1:4]
+        ax_xy.plot(ref[:, 1], ref[:, 0], "--", color="black", lw=1.2, label="reference")
+        ax_xy.plot(pt[:, 1], pt[:, 0], color="tab:blue", lw=1.0, label="ground truth")
+        ax_xy.set_xlabel("east (m)")
+        ax_xy.set_ylabel("north (m)")
+        ax_xy.set_aspect("equal", adjustable="datalim")
+        ax_xy.legend(fontsize=8, frameon=False)
+        ax_xy.grid(True, alpha=0.3)
+        for i, (name, sign) in enumerate((("north", 1), ("east", 1), ("altitude", -1))):
+            c = _AXIS_COLOURS[name]
+            ax_p.plot(t, sign * ref[:, i], "--", color=c, lw=1.0)
+            ax_p.plot(tt, sign * pt[:, i], color=c, lw=1.0, label=name)
+        ax_p.set_ylabel("position (m)")
+        ax_p.legend(**_LEGEND)
+        p_true = np.column_stack([np.interp(t, truth[:, 0], truth[:, 1 + i]) for i in range(3)])
+        err = np.linalg.norm(p_true - ref, axis=1)
+        ax_e.plot(t, 100 * err, color="tab:red", lw=1.0)
+        ax_e.set_ylabel("|error| (cm)")
+        tilt = np.degrees([r.command.tilt_rad for r in rows])
+        ax_t.plot(t, tilt, color="tab:purple", lw=1.0, label="tilt command")
+        fb = np.array([r.source == "PID" for r in rows])
+        if fb.any() and not fb.all():
+            ax_t.plot(t[fb], tilt[fb], ".", color="tab:grey", ms=3, label="PID fallback")
+        ax_t.set_ylabel("tilt (deg)")
+        ax_t.set_xlabel("time (s)")
+        ax_t.legend(**_LEGEND)
+        for ax in (ax_p, ax_e, ax_t):
+            ax.grid(True, alpha=0.3)
+    if results and "rms_error_m" in results:
+        title = (f"{results.get('controller', '')} on {results.get('trajectory', '')}: RMS "
+                 f"{100 * results['rms_error_m']:.1f} cm, max {100 * results['max_error_m']:.1f} cm")
+        if "solve_median_ms" in results:
+            title += f"; solver median {results['solve_median_ms']:.2f} ms, p99 {results['solve_p99_ms']:.2f} ms"
+        title += f"; fallback {results.get('fallback_switches', 0)}"
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path

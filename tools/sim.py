@@ -97,6 +97,10 @@ class Simulation:
         self.recording = RunRecording(out_dir / "run.rrd") if out_dir is not None else None
         self.vehicles = [self._build_vehicle(i) for i in range(scenario.vehicles)]
 
+    def clock_us(self) -> int:
+        """tlog stamps: the run's start wall time plus simulation time."""
+        return self._epoch_us + self.t_us
+
     def vehicle_folder(self, sysid: int) -> Path:
         """The run folder itself for one vehicle; `vehicleN/` inside it for several."""
         assert self.out_dir is not None
@@ -214,7 +218,9 @@ class Simulation:
         self.wall_s = time.monotonic() - t0
 
     # ------------------------------------------------------------------ results
-    def finish(self) -> dict:
+    def finish(self, extra: dict | None = None) -> dict:
+        """Close the run: tlogs, groundtruth.tum, flight.png, run.rrd, config.json (with `extra`,
+        e.g. a companion's results, beside the summary)."""
         summary = self.summary()
         for v in self.vehicles:
             for w in v.tlogs:
@@ -233,7 +239,7 @@ class Simulation:
                 "airframe": dataclasses.asdict(self.airframe) | {"folder": str(self.airframe.folder)},
                 "gcs_url": self.gcs_url, "speed": self.speed, "summary": summary,
                 "parameters": {f"vehicle{v.sysid}": v.fcu.params.as_dict() for v in self.vehicles},
-            }, self.out_dir / "config.json")
+            } | (extra or {}), self.out_dir / "config.json")
         return summary
 
     def _plot(self, v: Vehicle) -> None:

@@ -1,0 +1,234 @@
+"""`sfly fly`: take off on motion capture, follow a trajectory with the companion's position
+controller (NMPC with its PID fallback, or the PID alone) over MAVLink in offboard mode, land,
+and write the run folder: what `Simulation` writes (config.json, tlogs, groundtruth.tum,
+run.rrd, flight.png) plus reference.tum (the commanded reference at the control rate, TUM
+format as evo reads it), tracking.png (reference against ground truth) and the tracking
+figures in config.json under "tracking".
+
+Errors are measured on the bridge's ground truth, not on the FCU's estimate, over the time the
+node followed the reference (take-over to the reference's end).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import PlanStep, Scenario, SensorSwitches
+from common.errors import SflyError
+from common.links import memory_pair
+from common.mavlink_io import MavEndpoint
+
+log = logging.getLogger(__name__)
+
+CONTROLLERS = ("mpc", "pid")
+NAVS = ("mocap",)
+TAKEOFF_ALT_M = 2.0
+START_AFTER_S = 6.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FlyOptions:
+    nav: str = "mocap"
+    controller: str = "mpc"
+    trajectory: str = "figure8"
+    seed: int = 1
+    duration_s: float | None = None          # None: the whole reference, the hold and the landing
+    budget_ms: float = 10.0                  # MPC solve budget before the PID takes the step (half the period)
+    mpc: object | None = None                # companion.mpc.MpcConfig; None = defaults
+    limits: object | None = None             # companion.control.ControlLimits; None = the airframe's
+    rotor_failure_declared: bool = False     # tell the controller at take-over that a rotor is gone
+    scenario: Scenario | None = None
+    tlog: bool = True                        # companion.tlog in the run folder
+
+
+def check_options(o: FlyOptions) -> None:
+    if o.nav == "vision":
+        raise SflyError("--nav vision is not yet available (visual navigation comes with a later issue); "
+                        "use --nav mocap")
+    if o.nav not in NAVS:
+        raise SflyError(f"--nav {o.nav}: unknown (known: {', '.join(NAVS)})")
+    if o.controller not in CONTROLLERS:
+        raise SflyError(f"--controller {o.controller}: unknown (known: {', '.join(CONTROLLERS)})")
+    if o.duration_s is not None and not o.duration_s > 0:
+        raise SflyError(f"--duration {o.duration_s}: must be positive")
+
+
+def build_controller(o: FlyOptions, airframe):
+    from companion.control import ControlLimits, Fallback
+    from companion.mpc import MpcConfig, Nmpc
+    from companion.position_pid import PositionPid
+
+    drag = (airframe.drag_xy_nspm, airframe.drag_xy_nspm, airframe.drag_z_nspm)
+    limits = o.limits or ControlLimits.for_airframe(airframe)
+    cfg = o.mpc or MpcConfig()
+    pid = PositionPid(airframe.mass_kg, drag, limits, rate_hz=cfg.rate_hz)
+    if o.controller == "pid":
+        return pid, cfg.rate_hz
+    return Fallback(Nmpc(airframe.mass_kg, drag, limits, cfg), pid, budget_s=o.budget_ms * 1e-3), cfg.rate_hz
+
+
+def build_plan(spec: str, home):
+    from companion.offboard_control import TrajectoryPlan, WaypointPlan
+    from companion.trajectory import Waypoints, load_reference
+
+    ref = load_reference(spec, home=home, center_ned_m=(0.0, 0.0, -TAKEOFF_ALT_M))
+    if isinstance(ref, Waypoints):
+        return WaypointPlan(ref), None
+    return TrajectoryPlan(ref), ref.duration_s
+
+
+def fly(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, name: str | None = None) -> dict:
+    """Fly and (with `out`) write the run folder; returns the tracking figures."""
+    return fly_run(out, options, plan=plan, name=name)[0]
+
+
+def fly_run(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, name: str | None = None,
+            controller=None, setpoint_input=None, on_step=None):
+    """`fly`, returning (tracking figures, the companion node). `plan` overrides
+    `options.trajectory` with any companion.offboard_control.ReferencePlan, `name` says what it is;
+    `controller` replaces the one `options.controller` names (any PositionControl);
+    `setpoint_input` is the endpoint a SetpointPlan's setpoints arrive on; `on_step(t_s)` runs after
+    every HIL exchange (a setpoint producer, say)."""
+    from autopilot.telemetry import ONBOARD_RATES_HZ
+    from common.tlog import TlogWriter
+    from companion.offboard_control import OffboardConfig, OffboardControlNode
+    from tools.sim import Simulation
+
+    check_options(options)
+    base = options.scenario or Scenario()
+    home = base.origin
+    ref_s = None
+    if plan is None:
+        plan, ref_s = build_plan(options.trajectory, home)
+    # rough length of the flight: take-off, hand-over, the reference, hold, land
+    ref_guess = ref_s if ref_s is not None else 60.0
+    land_s = START_AFTER_S + 1.0 + ref_guess + 3.0
+    sc = dataclasses.replace(base, seed=options.seed, vehicles=1,
+                             sensors=dataclasses.replace(base.sensors if options.scenario else SensorSwitches(),
+                                                         mocap=True),
+                             plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", TAKEOFF_ALT_M))).validate()
+    sim = Simulation(sc, gcs_url=None, out_dir=out, speed=0)
+    v = sim.vehicles[0]
+    af = sim.airframe
+    built, rate_hz = build_controller(options, af)
+    controller = controller or built
+    a, b = memory_pair("companion")
+    tlog = TlogWriter(out / "companion.tlog") if out is not None and options.tlog else None
+    v.fcu.add_link(MavEndpoint(b, sysid=v.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
+    node = OffboardControlNode(MavEndpoint(a, sysid=v.sysid, compid=191, tlog=tlog, clock_us=sim.clock_us), v.sysid,
+                               controller, plan, thrust_max_total_n=af.thrust_max_total_n, n_rotors=len(af.rotors),
+                               cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=START_AFTER_S),
+                               setpoint_input=setpoint_input)
+    if options.rotor_failure_declared:
+        node.declare_rotor_failure()
+    step_us = 1_000_000 // sc.hil_rate_hz
+    limit_s = options.duration_s
+    land_sent = False
+    t0 = time.monotonic()
+    try:
+        while True:
+            t_s = sim.t_us * 1e-6
+            if limit_s is not None and t_s >= limit_s:
+                break
+            if node.phase == "done" and not land_sent:
+                land_at = t_s + 0.5
+                v.pilot.plan.append(PlanStep(land_at, "land"))
+                land_sent = True
+            if land_sent and not v.bridge.armed:
+                break
+            if limit_s is None and t_s > land_s + 60.0:
+                log.error("flight did not finish by %.0f s: stopping", t_s)
+                break
+            sim.run((sim.t_us + step_us) * 1e-6)
+            if on_step is not None:
+                on_step(sim.t_us * 1e-6)
+            node.spin()
+    finally:
+        wall_s = time.monotonic() - t0
+        sim.wall_s = wall_s                 # run() was called once per exchange: the whole loop's wall time
+        results = tracking_results(node, controller, v.record.truth_array())
+        results["wall_time_s"] = wall_s
+        results["controller"] = options.controller
+        results["trajectory"] = name or options.trajectory
+        summary = sim.finish({"tracking": results} if out is not None else None)
+        if tlog is not None:
+            tlog.close()
+        if out is not None:
+            write_reference_tum(out / "reference.tum", node)
+            try:
+                from tools.plots import plot_tracking
+                plot_tracking(out / "tracking.png", node, v.record.truth_array(), results)
+            except Exception as exc:        # a plotting failure must not lose the run folder
+                log.error("could not plot the tracking: %s", exc)
+    results["sim_time_s"] = summary["sim_time_s"]
+    results["landed"] = not summary["vehicles"][0]["armed_at_end"]
+    return results, node
+
+
+def tracking_results(node, controller, truth: np.ndarray) -> dict:
+    """RMS and maximum of |p_truth - p_ref| over the rows the node recorded while following,
+    solver times (median, p99, max, ms) and the fallback counts."""
+    from companion.control import Fallback
+    rows = node.rows
+    out: dict = {"engaged_s": node.engaged_s, "reference_end_s": node.finished_s, "steps": len(rows)}
+    if rows and len(truth):
+        end = node.finished_s if node.finished_s is not None else rows[-1].t_s
+        sel = [r for r in rows if r.t_s <= end]
+        t = np.array([r.t_s for r in sel])
+        p_ref = np.array([r.p_ref for r in sel])
+        p_true = np.column_stack([np.interp(t, truth[:, 0], truth[:, 1 + i]) for i in range(3)])
+        err = np.linalg.norm(p_true - p_ref, axis=1)
+        horiz = np.linalg.norm((p_true - p_ref)[:, :2], axis=1)
+        out |= {"rms_error_m": float(np.sqrt(np.mean(err ** 2))), "max_error_m": float(err.max()),
+                "rms_horizontal_m": float(np.sqrt(np.mean(horiz ** 2))),
+                "rms_vertical_m": float(np.sqrt(np.mean((p_true - p_ref)[:, 2] ** 2))),
+                "tracked_s": float(t[-1] - t[0])}
+        # attitude: commanded tilt, and the true tilt while following
+        out["max_tilt_command_deg"] = math.degrees(max(r.command.tilt_rad for r in sel))
+        out["max_thrust_command_n"] = max(r.command.thrust_n for r in sel)
+        win = (truth[:, 0] >= t[0]) & (truth[:, 0] <= t[-1])
+        q = truth[win, 4:8]
+        if len(q):
+            # body z down: tilt = angle between body z and NED z; R[2, 2] = 1 - 2 (x^2 + y^2)
+            c = np.clip(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1.0, 1.0)
+            out["max_tilt_truth_deg"] = float(np.degrees(np.arccos(c)).max())
+    if isinstance(controller, Fallback):
+        s = np.array(controller.solve_times_s) * 1e3
+        c = np.array(controller.cpu_times_s) * 1e3
+        if len(s):
+            out |= {"solve_median_ms": float(np.median(s)), "solve_p99_ms": float(np.percentile(s, 99)),
+                    "solve_max_ms": float(s.max()), "solve_cpu_median_ms": float(np.median(c)),
+                    "solve_cpu_p99_ms": float(np.percentile(c, 99)), "solves": int(len(s))}
+        out |= {"fallback_switches": controller.switches, "fallback_steps": controller.fallback_steps,
+                "fallback_events": [(round(t, 3), text) for t, text in controller.events[:20]]}
+    else:
+        out |= {"fallback_switches": 0, "fallback_steps": 0}
+    out["rotor_failure_declared"] = node.rotor_failure_declared
+    return out
+
+
+def write_reference_tum(path: Path, node) -> None:
+    """The reference the node followed, one row per control step: position and heading (level)."""
+    from common.rotations import euler_to_quat
+    from tools.recorder import write_tum
+    rows = []
+    for r in node.rows:
+        q = euler_to_quat(0.0, 0.0, r.yaw_ref)
+        rows.append((r.t_s, *r.p_ref, *q))
+    write_tum(path, np.array(rows, dtype=float).reshape(-1, 8))
+
+
+def summary_line(r: dict) -> str:
+    if "rms_error_m" not in r:
+        return f"{r['controller']} on {r['trajectory']}: the reference was never followed"
+    line = (f"{r['controller']} on {r['trajectory']}: RMS error {100 * r['rms_error_m']:.1f} cm, "
+            f"max {100 * r['max_error_m']:.1f} cm over {r['tracked_s']:.1f} s")
+    if "solve_median_ms" in r:
+        line += f"; solver median {r['solve_median_ms']:.2f} ms, p99 {r['solve_p99_ms']:.2f} ms"
+    line += f"; fallback {r['fallback_switches']} switches ({r['fallback_steps']} steps)"
+    return line

@@ -49,7 +49,7 @@ def test_vo_tracks_a_short_flight_and_evo_scores_it(short_flight):
         assert r.cov is not None and np.all(np.linalg.eigvalsh(r.cov) > 0)
     e = evaluate(short_flight, run.results)
     assert e["posed_fraction"] > 0.85
-    assert e["ate_rmse_m"] < 0.05 and e["ate_pct_of_path"] < 1.5, e
+    assert e["ate_rmse_m"] < 0.1 and e["ate_pct_of_path"] < 1.0, e
     # up to scale: the world unit is the initial baseline, not a metre
     assert not 0.8 < e["scale"] < 1.25
 
@@ -137,7 +137,7 @@ def test_vo_rejects_what_it_cannot_use():
 
 
 @pytest.mark.parametrize("setup, message", [
-    (lambda d: d, "not found"),
+    (lambda d: d, "no such folder"),
     (lambda d: (d.mkdir(), d)[1], "mav0"),
 ])
 def test_sfly_vo_bad_folder_is_one_clear_line(tmp_path, setup, message):

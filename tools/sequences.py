@@ -8,7 +8,8 @@ use these names; the seed varies the world's textures and the sensor noise, not 
 
 - hover: a 1 m sidestep (parallax to initialise on), then 20 s of hover at 3 m;
 - slow: a 8 m x 4 m lawn-mower at 4 m, 0.5 m/s;
-- fast: a 25 m x 8 m loop at 5 m, 3 m/s (4.5 m/s at the middle of each leg);
+- fast: a 25 m x 8 m loop at 6 m (clear of the 5.2 m container stack and the 3 m maze
+  walls by at least 3 m), 3 m/s (4.5 m/s at the middle of each leg);
 - rotation: yaw on the spot at 4 m, 360 deg each way at 45 deg/s;
 - altitude: climb from 2 m to 15 m and back over flat ground at 0.5 m/s;
 - structures: passes at 11 m over the 8.3 m tower, the 6.5 m house and the 4.2 m hall;
@@ -58,8 +59,8 @@ SEQUENCES = {s.name: s for s in (
     Sequence("hover", _s((0, 0, -3, 0), (1, 0, -3, 0), (0, 0, -3, 0, 20.0)), speed_mps=0.5),
     Sequence("slow", _s((0, 0, -3, 0), (0, 0, -4, 0), (8, 0, -4, 0), (8, 4, -4, 0), (0, 4, -4, 0), (0, 0, -4, 0),
                         (0, 0, -3, 0)), speed_mps=0.5),
-    Sequence("fast", _s((0, 0, -3, 0), (0, 0, -5, 0), (25, 0, -5, 0), (25, 8, -5, 0), (0, 8, -5, 0), (0, 0, -5, 0),
-                        (0, 0, -3, 0)), speed_mps=3.0),
+    Sequence("fast", _s((0, 0, -3, 0), (0, 0, -6, 0), (0, 3, -6, 0), (25, 3, -6, 0), (25, 11, -6, 0), (0, 11, -6, 0),
+                        (0, 0, -6, 0), (0, 0, -3, 0)), speed_mps=3.0),
     Sequence("rotation", _s((0, 0, -3, 0), (0, 0, -4, 0), (0, 0, -4, D(120)), (0, 0, -4, D(240)), (0, 0, -4, D(360)),
                             (0, 0, -4, D(240)), (0, 0, -4, D(120)), (0, 0, -4, 0), (0, 0, -3, 0)),
              yaw_rate_dps=45.0),

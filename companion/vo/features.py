@@ -10,6 +10,7 @@ import numpy as np
 
 LK_WIN = (15, 15)
 LK_LEVELS = 3
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)   # exact to the corners
 LK_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
 
@@ -31,7 +32,8 @@ class PinholeCamera:
         """Pixels (N, 2) -> ideal normalised coordinates (N, 2)."""
         if len(px) == 0:
             return np.zeros((0, 2))
-        return cv2.undistortPoints(np.asarray(px, np.float64).reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+        return cv2.undistortPoints(np.asarray(px, np.float64).reshape(-1, 1, 2), self.K, self.dist, None, None, None,
+                                   _UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def project(self, x_norm: np.ndarray) -> np.ndarray:
         """Ideal normalised coordinates (N, 2) -> pixels (N, 2), with distortion."""

@@ -3,8 +3,10 @@
 Roll and pitch are corrected towards the gravity direction seen by the
 accelerometer (weighted down when the specific force is far from 1 g), heading
 towards the magnetometer's horizontal field; an external attitude (motion
-capture, vision) replaces both when it is fresh. Plain floats: NumPy's per-call
-overhead on 3-vectors costs more than the arithmetic at this rate.
+capture, vision) replaces both when it is fresh, and for external_hold_s after it
+stops the gyro alone carries the attitude (while the position is dead-reckoned).
+Plain floats: NumPy's per-call overhead on 3-vectors costs more than the arithmetic
+at this rate.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ class AttitudeGains:
     kp_external: float = 2.0     # rad/s per rad of error to an external attitude
     ki_bias: float = 0.05        # 1/s, gyro-bias integrator
     bias_limit_rps: float = 0.05
+    external_hold_s: float = 5.0  # after an external attitude stops: gyro alone this long (dead reckoning)
 
 
 class AttitudeEstimator:
@@ -72,6 +75,11 @@ class AttitudeEstimator:
             ex = s * 2.0 * (w * qx - x * qw - y * qz + z * qy) * self.g.kp_external
             ey = s * 2.0 * (w * qy + x * qz - y * qw - z * qx) * self.g.kp_external
             ez = s * 2.0 * (w * qz - x * qy + y * qx - z * qw) * self.g.kp_external
+        elif self._ext_q is not None and self._ext_age_s < self.g.external_hold_s:
+            # the external reference has just stopped: dead-reckon on the gyro (bias learnt against it).
+            # The accelerometer cannot tell tilt from acceleration, so while the position is dead-reckoned
+            # on the same attitude, its correction would hide every horizontal acceleration
+            pass
         else:
             ax, ay, az = accel_frd
             n = math.sqrt(ax * ax + ay * ay + az * az)

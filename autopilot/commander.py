@@ -32,6 +32,8 @@ class CommanderConfig:
     rtl_return_alt_m: float = 10.0           # PX4 RTL_RETURN_ALT
     acceptance_radius_m: float = 1.0         # PX4 NAV_ACC_RAD
     cruise_speed_mps: float = 3.0
+    position_timeout_s: float = 5.0          # PX4 EKF2_NOAID_TOUT: dead reckoning longest, then position invalid
+    position_failsafe_delay_s: float = 1.0   # PX4 COM_POS_FS_DELAY: invalid this long, then land
 
 
 class CommandRefused(Exception):
@@ -48,6 +50,7 @@ class NavInputs:
     estimator_ok: bool
     battery_remaining: float = 1.0
     sensors_ok: bool = True
+    position_age_s: float = 0.0     # time since the last absolute position (motion capture, vision, GPS)
 
 
 @dataclass
@@ -79,6 +82,8 @@ class Commander:
         self._land_candidate_s = 0.0
         self._landed_for_s = 0.0
         self._landing = False                # descending under LAND, mission land or RTL land
+        self.position_lost = False           # dead reckoned past position_timeout_s
+        self._position_failsafe = False
         self.t_s = 0.0
 
     # --- commands -------------------------------------------------------------
@@ -232,6 +237,7 @@ class Commander:
                 self._enter(FlightMode.RTL, nav)
             else:
                 self._enter(FlightMode.HOLD, nav)
+        self._check_position(nav)
         if self.mode is FlightMode.TAKEOFF and self.setpoint is not None:
             self._takeoff_step(nav, dt_s)
         elif self.mode is FlightMode.OFFBOARD:
@@ -256,6 +262,28 @@ class Commander:
                     and self.runner is None:
                 self.events.append("Auto-disarm: no takeoff")
                 self.disarm()
+
+    def _check_position(self, nav: NavInputs) -> None:
+        """Position-loss failsafe: the estimator dead-reckons on the IMU without aiding; after
+        position_timeout_s the position is invalid, and position_failsafe_delay_s later the
+        vehicle lands (PX4: EKF2_NOAID_TOUT, then COM_POS_FS_DELAY; land, as PX4 does without
+        a position). Aiding that returns before then is taken back without a word more."""
+        cfg = self.cfg
+        age = nav.position_age_s
+        if age <= cfg.position_timeout_s:
+            if self.position_lost:
+                self.events.append("Position aiding regained")
+            self.position_lost = self._position_failsafe = False
+            return
+        if not self.position_lost:
+            self.position_lost = True
+            self.events.append(f"Position lost: no aiding for {cfg.position_timeout_s:.1f} s")
+        if self.landed or self._position_failsafe or age <= cfg.position_timeout_s + cfg.position_failsafe_delay_s:
+            return
+        self._position_failsafe = True
+        if not self._landing:
+            self.events.append("Failsafe: position lost, landing")
+            self.land(nav)
 
     def _takeoff_step(self, nav: NavInputs, dt_s: float) -> None:
         """Velocity-controlled climb at the take-off speed, braking at TAKEOFF_BRAKE_MPS2 into the
@@ -320,7 +348,10 @@ class Commander:
         # velocity-controlled descent: the position setpoint follows the vehicle down
         self.setpoint = PositionSetpoint((sp.p_ned_m[0], sp.p_ned_m[1], nav.p_ned_m[2]),
                                          (0.0, 0.0, cfg.land_speed_mps), sp.yaw_rad)
-        still = abs(nav.v_ned_mps[2]) < 0.15 and math.hypot(nav.v_ned_mps[0], nav.v_ned_mps[1]) < 0.3
+        # without aiding the horizontal velocity is dead-reckoned and not to be trusted (PX4 skips
+        # its horizontal-movement check when the velocity is invalid)
+        still = abs(nav.v_ned_mps[2]) < 0.15 and (self.position_lost
+                                                   or math.hypot(nav.v_ned_mps[0], nav.v_ned_mps[1]) < 0.3)
         low_thrust = nav.thrust_fraction < 0.7 * nav.hover_fraction
         self._land_candidate_s = self._land_candidate_s + dt_s if (still and low_thrust) else 0.0
         if self._land_candidate_s >= cfg.land_detect_time_s:

@@ -40,6 +40,7 @@ from autopilot.position import PositionController
 from autopilot.position_estimator import PositionEstimator
 from autopilot.signing_service import SigningService
 from autopilot.telemetry import DEFAULT_RATES_HZ, LinkStreams
+from autopilot.vision_input import ExternalVision
 from common import geodesy
 from common.config import Origin
 from common.mavlink_extra import MAVLINK_MSG_ID_PROTOCOL_VERSION, MAVLink_protocol_version_message
@@ -93,6 +94,7 @@ class Fcu:
         self.params = p = ParamStore(with_defaults(DEFINITIONS, MAV_SYS_ID=cfg.sysid), params_path)
         self.att_est = AttitudeEstimator(attitude_estimator_gains_from_params(p))
         self.pos_est = PositionEstimator(p.get("EKF2_ACC_NOISE"), p.get("EKF2_ACC_B_NOISE"))
+        self.vision = ExternalVision(p, self.pos_est, self.att_est)   # the companion's VIO (ODOMETRY)
         self.att_ctl = AttitudeController((airframe.ixx_kgm2, airframe.iyy_kgm2, airframe.izz_kgm2),
                                           attitude_gains_from_params(p))
         self.pos_ctl = PositionController(airframe.mass_kg, airframe.thrust_max_total_n, position_gains_from_params(p))
@@ -126,7 +128,8 @@ class Fcu:
         self._accel = (0.0, 0.0, -9.80665)
         self._mag = None
         self._baro = (0.0, 0.0, 0.0)
-        self._seen_us = {"imu": -10**12, "mag": -10**12, "baro": -10**12, "gps": -10**12, "mocap": -10**12}
+        self._seen_us = {"imu": -10**12, "mag": -10**12, "baro": -10**12, "gps": -10**12, "mocap": -10**12,
+                        "vision": -10**12}
         self._gps_utc_us = 0             # UTC at the last HIL_GPS (for SYSTEM_TIME), 0 = unknown
         self._q_sp = (1.0, 0.0, 0.0, 0.0)
         self._rate_sp_override = None
@@ -343,6 +346,7 @@ class Fcu:
             estimator_ok=self.estimator_ok,
             battery_remaining=self.battery.remaining,
             sensors_ok=self._fresh("imu") and self._fresh("baro") and self._fresh("mag"),
+            position_age_s=self.pos_est.age_s if self.pos_est.valid else 0.0,
         )
 
     def _fresh(self, sensor: str, max_age_s: float = SENSOR_MAX_AGE_S) -> bool:
@@ -428,6 +432,12 @@ class Fcu:
             self._offboard(lambda: self.commander.offboard.on_position_target(msg, self.nav_inputs(), self.commander.t_s))
         elif kind == "SET_ATTITUDE_TARGET" and self._for_me(msg):
             self._offboard(lambda: self.commander.offboard.on_attitude_target(msg, self.commander.t_s))
+        elif kind == "ODOMETRY" and msg.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_MOCAP:
+            self._on_odometry(msg)
+        elif self.vision.is_vision(msg):
+            # external vision (the companion's VIO), when motion capture is not there to do better
+            if not self._fresh("mocap", MOCAP_MAX_AGE_S) and self.vision.handle(msg, self.t_us):
+                self._seen_us["vision"] = self.t_us
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:     # a request: answer with our time (ns) and echo theirs
                 ep.send(ep.mav.timesync_encode(max(0, self.t_us) * 1000, msg.ts1))
@@ -540,7 +550,7 @@ class Fcu:
         present = SENSORS_BASE
         if self._fresh("gps", 5.0):
             present |= S.MAV_SYS_STATUS_SENSOR_GPS
-        if self._fresh("mocap", 5.0):
+        if self._fresh("mocap", 5.0) or self._fresh("vision", 5.0):
             present |= S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         health = present
         for sensor, bit in (("imu", S.MAV_SYS_STATUS_SENSOR_3D_GYRO | S.MAV_SYS_STATUS_SENSOR_3D_ACCEL),
@@ -548,7 +558,7 @@ class Fcu:
                             ("gps", S.MAV_SYS_STATUS_SENSOR_GPS)):
             if not self._fresh(sensor):
                 health &= ~bit
-        if not self._fresh("mocap", MOCAP_MAX_AGE_S):
+        if not (self._fresh("mocap", MOCAP_MAX_AGE_S) or self._fresh("vision", MOCAP_MAX_AGE_S)):
             health &= ~S.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         if not self.estimator_ok:
             health &= ~S.MAV_SYS_STATUS_AHRS

@@ -220,6 +220,9 @@ DEFINITIONS: tuple[ParamDef, ...] = (
           "Attitude filter: weight of an external attitude (motion capture, vision)"),
     _real("ATT_W_GYRO_BIAS", _EST.ki_bias, 0.0, 1.0, "1/s", "Attitude filter: gyro bias integrator gain"),
     _real("ATT_BIAS_MAX", _EST.bias_limit_rps, 0.0, 2.0, "rad/s", "Attitude filter: gyro bias limit"),
+    _real("ATT_EXT_HOLD_T", _EST.external_hold_s, 0.0, 30.0, "s",
+          "Attitude filter: after an external attitude stops, the gyro alone this long before the "
+          "accelerometer and magnetometer take over (they cannot tell tilt from acceleration)"),
     # --- position control (HLP, 250 Hz) -----------------------------------------------
     _real("MPC_XY_P", _POS.kp_xy, 0.05, 10.0, "1/s", "Horizontal position P gain: velocity per position error"),
     _real("MPC_Z_P", _POS.kp_z, 0.05, 10.0, "1/s", "Vertical position P gain: velocity per position error"),
@@ -279,6 +282,22 @@ DEFINITIONS: tuple[ParamDef, ...] = (
           "Accelerometer bias random walk assumed by the position estimator"),
     _real("EKF2_EVP_NOISE", 0.002, 0.0001, 10.0, "m",
           "Standard deviation of external (motion capture, vision) position measurements"),
+    # --- external vision (the companion's VIO: ODOMETRY / VISION_POSITION_ESTIMATE) --------
+    _int("EKF2_EV_CTRL", 15, 0, 15, "",
+         "External vision fusion, bitmask: 1 horizontal position, 2 vertical position, 4 velocity, "
+         "8 yaw (here the whole attitude, as motion capture gives it)"),
+    _real("EKF2_EV_DELAY", 0.0, 0.0, 300.0, "ms",
+          "External vision delay relative to the IMU, on top of the message's age"),
+    _int("EKF2_EV_NOISE_MD", 0, 0, 1, "",
+         "External vision noise: 0 the message's covariance, floored by EKF2_EVP_NOISE/EKF2_EVV_NOISE; "
+         "1 those parameters"),
+    _real("EKF2_EVV_NOISE", 0.1, 0.01, 10.0, "m/s", "Standard deviation of external vision velocity"),
+    _real("EKF2_EVP_GATE", 5.0, 1.0, 10.0, "SD", "External vision position innovation gate"),
+    _real("EKF2_EVV_GATE", 3.0, 1.0, 10.0, "SD", "External vision velocity innovation gate"),
+    _int("EKF2_NOAID_TOUT", int(round(_cmd("position_timeout_s", 5.0) * 1e6)), 500_000, 10_000_000, "us",
+         "Longest inertial dead reckoning without position aiding; the position is invalid after it"),
+    _int("COM_POS_FS_DELAY", int(round(_cmd("position_failsafe_delay_s", 1.0))), 1, 100, "s",
+         "Position invalid for this long: failsafe (land)"),
     # --- telemetry stream rates (GCS links) ------------------------------------------------
     *(_real(param, DEFAULT_RATES_HZ[msg], 0.0, 100.0, "Hz", f"{msg} rate on GCS links; 0 = off")
       for msg, param in STREAM_RATE_PARAMS.items()),
@@ -509,6 +528,7 @@ ATTITUDE_ESTIMATOR_PARAMS = (
     ("kp_external", "ATT_W_EXT_HDG", 1.0),
     ("ki_bias", "ATT_W_GYRO_BIAS", 1.0),
     ("bias_limit_rps", "ATT_BIAS_MAX", 1.0),
+    ("external_hold_s", "ATT_EXT_HOLD_T", 1.0),
 )
 POSITION_GAIN_PARAMS = (
     ("kp_xy", "MPC_XY_P", 1.0),
@@ -538,6 +558,8 @@ COMMANDER_PARAMS = (
     ("rtl_descend_alt_m", "RTL_DESCEND_ALT", 1.0),
     ("acceptance_radius_m", "NAV_ACC_RAD", 1.0),
     ("cruise_speed_mps", "MPC_XY_CRUISE", 1.0),
+    ("position_timeout_s", "EKF2_NOAID_TOUT", 1e-6),           # us -> s
+    ("position_failsafe_delay_s", "COM_POS_FS_DELAY", 1.0),
 )
 
 

@@ -5,7 +5,9 @@ seeded survey path in offboard mode (translation, rotation, altitude change), th
 camera rig renders the airframe's cameras at their rates (sensor effects included) into
 the EuRoC writer and run.rrd, and the IMU
 readings the bridge sent to the FCU (noise and bias walk included) are written at
-200 Hz beside the ground truth. Timestamps are simulation time in ns.
+200 Hz (each row the mean of the HIL-rate readings since the previous one, as an IMU's own
+decimation filter does, so the noise densities in sensor.yaml hold) beside the ground
+truth. Timestamps are simulation time in ns.
 """
 from __future__ import annotations
 
@@ -74,7 +76,8 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
         rrd.add_camera(entity, s)
     v.cameras.add_sink(lambda f: writer.write_frame(f.camera, f.t_ns, f.image))
     v.cameras.add_sink(lambda f: rrd.frame(entity, f.camera, f.t_ns, f.image))
-    imu_rows, gt_rows = [], []
+    imu_rows, gt_rows, imu_acc = [], [], []
+    per_row = max(1, sc.hil_rate_hz // IMU_RATE_HZ)
     t0 = time.monotonic()
     step_us = 1_000_000 // sc.hil_rate_hz
     try:
@@ -84,8 +87,16 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
             v.frames.take_all()                       # no in-process companion here: the writer is a sink
             t_us = v.bridge.t_us - step_us          # the state and IMU of the exchange just made
             st, imu = v.bridge.state, v.bridge.last_imu
-            if imu_due.due(t_us) and imu is not None:
-                imu_rows.append(ImuSample(imu.t_us * 1000, imu.gyro_frd_rps, imu.accel_frd_mps2))
+            if imu is not None:
+                imu_acc.append((imu.t_us, imu.gyro_frd_rps, imu.accel_frd_mps2))
+            if imu_due.due(t_us):
+                if len(imu_acc) >= per_row:                 # (the first interval is partial: dropped)
+                    # the mean of the HIL-rate readings since the last row (an IMU's own decimation
+                    # filter), stamped at their mean time: the noise density stays what sensor.yaml says
+                    t_mean = round(sum(a[0] for a in imu_acc) * 1000 / len(imu_acc))
+                    imu_rows.append(ImuSample(t_mean, tuple(np.mean([a[1] for a in imu_acc], axis=0)),
+                                              tuple(np.mean([a[2] for a in imu_acc], axis=0))))
+                imu_acc = []
             if gt_due.due(t_us):
                 gt_rows.append(GroundTruthSample(t_us * 1000, tuple(st.p_ned_m), tuple(st.q_wxyz), tuple(st.v_ned_mps),
                                                  tuple(v.bridge.imu.bias_gyro_rps), tuple(v.bridge.imu.bias_accel_mps2)))

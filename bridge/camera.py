@@ -30,10 +30,21 @@ the block its centre is in, provided the block is at least as wide as the disc's
 Other tiles use the ball of radius s * a about o + s c, s the ray parameter. Marching
 this "fat ray" through the pyramid gives a lower bound on every first hit in the tile:
 16 x 16 tiles, then 8 x 8, then 4 x 4 where the 8 x 8 bound stopped at an edge. From the
-bound every ray first tries the next three patches (most rays hit there), the others run
-the pyramid descent. The bounds are conservative, so the result is the same as marching
-every ray from the camera, only faster. The rays of an 8 x 8 tile go through each stage
-together, so the CPU overlaps independent rays instead of waiting on one ray's chain.
+bound every ray first tries the patch it is over (most rays hit there), then the next
+three, the others run the pyramid descent. The bounds are conservative, so the result is
+the same as marching every ray from the camera, only faster.
+
+Lanes. The 64 rays of an 8 x 8 tile are lanes that go through each stage together, and
+the common path is split into loops of one kind each: loops without loads (the patch under
+the start point and where the ray leaves it; the root of the patch's quadratic, without
+branches; the texel weights), which the compiler turns into SIMD code, and loops that only
+load (the corner heights, the texels), in which the loads of independent rays overlap
+instead of each waiting at the end of one ray's chain (this CPU has no fast gather). The
+texels of the first patches are prefetched before the solve, so they are in cache when
+the hits are shaded. The ray table is laid out per tile in these lanes once per camera;
+the pyramid keeps a block's maximum, minimum and neighbourhood maximum in one 16-byte
+record, so a block costs one cache line. Only the rays that miss their first patch take
+the scalar paths (next patches, pyramid descent).
 
 Depth is the hit's distance along the camera z axis (what a depth camera reports), +inf
 where the ray leaves the world (off the grid, or into the sky); such pixels read
@@ -48,7 +59,10 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from airframes.spec import CameraSpec, StereoSpec
 from bridge.world import World
@@ -139,10 +153,9 @@ _FASTMATH = {"contract", "arcp", "nsz"}   # FMA and reciprocals; never assumes a
 _NUDGE = 1e-7        # grid cells: the point used to pick the block a ray is in, ahead of it
 _MAX_STEPS = 1 << 16     # a grazing ray across the whole grid takes ~2e4
 _FAST_PATCHES = 3        # patches tried along each ray before the pyramid march
-_EDGE = 1e-9             # grid cells: a root this close to a patch's edge is in the patch
 _DISC_MAX_RAD = math.radians(80.0)   # tiles with rays steeper than this bound by descent
-_WALK_PATCHES = 6.0
-_REFINE_GAP_M = 0.2       # a 4 x 4 cone stopped this far above the ground is split into 2 x 2      # solve patch by patch when the stretch to search crosses fewer boundaries
+_WALK_PATCHES = 6.0      # solve patch by patch when the stretch to search crosses fewer boundaries
+_REFINE_GAP_M = 0.2      # an 8 x 8 cone stopped by a maximum this far above its block's minimum is split
 
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
@@ -293,29 +306,10 @@ def _first_patches(X0, Y0, Z0, dX, dY, dD, s, P, Q, H):
                 return s + t   # the ray is over this patch from s until it meets it
         s = se
     return -s
-    nX = _NUDGE if dX > 0.0 else -_NUDGE
-    nY = _NUDGE if dY > 0.0 else -_NUDGE
-    for _ in range(_FAST_PATCHES):
-        Xn = X0 + s * dX + nX
-        Yn = Y0 + s * dY + nY
-        if not (0.0 <= Xn <= P and 0.0 <= Yn <= Q):
-            return -s
-        i = min(int(Xn), P - 1)
-        j = min(int(Yn), Q - 1)
-        h00, h10, h01, h11 = _corners(H, i, j)
-        t = s + _patch_root(X0, Y0, Z0, dX, dY, dD, s, i, j, h00, h10, h01, h11)
-        X = X0 + t * dX
-        Y = Y0 + t * dY
-        if i - _EDGE <= X <= i + 1 + _EDGE and j - _EDGE <= Y <= j + 1 + _EDGE:
-            return t           # the ray is over this patch from s until it meets it
-        sx = ((i + 1 if dX > 0.0 else i) - X0) / dX if dX != 0.0 else np.inf
-        sy = ((j + 1 if dY > 0.0 else j) - Y0) / dY if dY != 0.0 else np.inf
-        s = min(sx, sy)
-    return -s
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols, gmax, inside):
+def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, PY, off, ncols, gmax, inside):
     """First hit parameter of one ray from s on (inf if it leaves the world).
 
     Descends the maximum pyramid; in a block the ray gets below the maximum of, the hit is
@@ -343,7 +337,7 @@ def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols,
         if climb:
             # climb while the ray is above the parent block's maximum where it is now
             z = Z0 - s * dD
-            while lvl < top and Mx[off[lvl + 1] + (bi >> 1) * ncols[lvl + 1] + (bj >> 1)] < z:
+            while lvl < top and PY[off[lvl + 1] + (bi >> 1) * ncols[lvl + 1] + (bj >> 1), 0] < z:
                 lvl += 1
                 bi >>= 1
                 bj >>= 1
@@ -355,8 +349,8 @@ def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols,
             mn = min(min(h00, h10), min(h01, h11))
         else:
             k = off[lvl] + bi * ncols[lvl] + bj
-            mx = np.float64(Mx[k])
-            mn = np.float64(Mn[k])
+            mx = np.float64(PY[k, 0])
+            mn = np.float64(PY[k, 1])
         sr = _below_plane(Z0, dD, s, mx)
         if sr < se:
             if mn == mx:
@@ -381,7 +375,7 @@ def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, Mx, Mn, off, ncols,
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, Mn, off, ncols, gmax):
+def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, PY, off, ncols, gmax):
     """Lower bound on the first hit of every ray in a cone: the ball of radius rho * s
     (grid cells) about X0 + s * (dX, dY), whose lowest point is at Z0 - s * rate, is clear
     of the terrain up to the returned s. Returns (s, level to continue at, how far the
@@ -408,7 +402,7 @@ def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, Mn, off, n
             lvl += 1               # the ball outgrows the block's neighbourhood
             continue
         k = off[lvl] + bi * ncols[lvl] + bj
-        nb = np.float64(Nb[k])
+        nb = np.float64(PY[k, 2])
         sr = _below_plane(Z0, rate, s, nb)
         if sr >= se:
             s = se
@@ -419,13 +413,13 @@ def _march_cone(X0, Y0, Z0, dX, dY, rate, rho, s, lvl, top, P, Q, Nb, Mn, off, n
             continue
         s = sr
         if lvl == 1 or (1 << (lvl - 1)) < rho * se:
-            return s, lvl, nb - np.float64(Mn[k])
+            return s, lvl, nb - np.float64(PY[k, 1])
         lvl -= 1
     return s, lvl, 0.0
 
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
-def _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, s, lvl, top, P, Q, Nb, Mn, off, ncols, gmax):
+def _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, s, lvl, top, P, Q, PY, off, ncols, gmax):
     """Lower bound for the rays of one tile: a descent below the camera (disc mode) or a
     ray parameter (ball mode), and the pyramid level to continue at."""
     a = cone[0]
@@ -443,98 +437,273 @@ def _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, s, lvl, top, P, Q, Nb, Mn, off
         cm = dd * cone[4] - math.sqrt(max(1.0 - dd * dd, 0.0)) * cone[5]
         delta = al / (cm * cm)
         k = inv_m / dd
-        return _march_cone(X0, Y0, Z0, dn * k, de * k, 1.0, delta * inv_m, s, lvl, top, P, Q, Nb, Mn, off,
+        return _march_cone(X0, Y0, Z0, dn * k, de * k, 1.0, delta * inv_m, s, lvl, top, P, Q, PY, off,
                            ncols, gmax)
     # the rays at parameter s lie in the ball of radius s * al about the centre ray's point
-    return _march_cone(X0, Y0, Z0, dn * inv_m, de * inv_m, dd + al, al * inv_m, s, lvl, top, P, Q, Nb,
-                       Mn, off, ncols, gmax)
+    return _march_cone(X0, Y0, Z0, dn * inv_m, de * inv_m, dd + al, al * inv_m, s, lvl, top, P, Q, PY, off,
+                       ncols, gmax)
+
+
+@intrinsic
+def _prefetch(typingctx, ary, idx):
+    """Hint the cache to fetch element idx of a 1-D array (no effect on results)."""
+    sig = types.void(ary, idx)
+
+    def codegen(context, builder, signature, args):
+        arr = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.gep(arr.data, [args[1]])
+        i32 = ir.IntType(32)
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])   # read, all cache levels, data
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_prefetch(texf, W, IDX, n):
+    """Ask for the texel lines of the lanes' first patches (where most of them hit), to be
+    read after the solve."""
+    for k in range(n):
+        b = IDX[k]
+        _prefetch(texf, b)
+        _prefetch(texf, b + W)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_directions(R, inv_m, RL, DX, DY, DD, n):
+    """World directions of n lanes (camera-frame rays RL, (3, n)): north and east in grid
+    cells, down in metres, per unit ray length (vectorises)."""
+    for k in range(n):
+        a = RL[0, k]
+        b = RL[1, k]
+        c = RL[2, k]
+        DX[k] = (R[0, 0] * a + R[0, 1] * b + R[0, 2] * c) * inv_m
+        DY[k] = (R[1, 0] * a + R[1, 1] * b + R[1, 2] * c) * inv_m
+        DD[k] = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_patches(X0, Y0, DX, DY, S, n, P, Q, W, IDX, U, V, SE, OK):
+    """Stage 1 of the first-patch test (no loads: vectorises): the patch each lane is over
+    at its start S, where the ray leaves it, the start point relative to the patch."""
+    for k in range(n):
+        dX = DX[k]
+        dY = DY[k]
+        s0 = S[k]
+        fin = s0 < np.inf
+        s = s0 if fin else 0.0
+        Xs = X0 + s * dX
+        Ys = Y0 + s * dY
+        Xn = Xs + (_NUDGE if dX > 0.0 else -_NUDGE)
+        Yn = Ys + (_NUDGE if dY > 0.0 else -_NUDGE)
+        ok = fin & (Xn >= 0.0) & (Xn <= P) & (Yn >= 0.0) & (Yn <= Q)
+        i = int(min(max(Xn, 0.0), P - 1.0))
+        j = int(min(max(Yn, 0.0), Q - 1.0))
+        sx = ((i + 1.0 if dX > 0.0 else 1.0 * i) - X0) / dX if dX != 0.0 else np.inf
+        sy = ((j + 1.0 if dY > 0.0 else 1.0 * j) - Y0) / dY if dY != 0.0 else np.inf
+        IDX[k] = i * W + j
+        U[k] = Xs - i
+        V[k] = Ys - j
+        SE[k] = min(sx, sy) - s
+        OK[k] = ok
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_corners(Hf, W, IDX, n, C00, C10, C01, C11):
+    """Stage 2: the corner heights (loads only)."""
+    for k in range(n):
+        b = IDX[k]
+        C00[k] = Hf[b]
+        C01[k] = Hf[b + 1]
+        C10[k] = Hf[b + W]
+        C11[k] = Hf[b + W + 1]
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_roots(Z0, DX, DY, DD, S, n, U, V, SE, OK, C00, C10, C01, C11):
+    """Stage 3 (vectorises): _patch_root for every lane without branches. S becomes the
+    hit, or -(where to go on from) where the lane's ray does not meet its first patch."""
+    for k in range(n):
+        dX = DX[k]
+        dY = DY[k]
+        dD = DD[k]
+        s0 = S[k]
+        s = s0 if s0 < np.inf else 0.0
+        h00 = np.float64(C00[k])
+        h10 = np.float64(C10[k])
+        h01 = np.float64(C01[k])
+        h11 = np.float64(C11[k])
+        u = U[k]
+        v = V[k]
+        b = h10 - h00
+        c = h01 - h00
+        d = h00 - h10 - h01 + h11
+        C = (Z0 - s * dD) - (h00 + b * u + c * v + d * u * v)
+        B = -dD - (b * dX + c * dY + d * (u * dY + v * dX))
+        A = -d * dX * dY
+        disc = B * B - 4.0 * A * C
+        sq = math.sqrt(max(disc, 0.0))
+        neg = B < 0.0
+        t = (2.0 * C if neg else B + sq) / (sq - B if neg else -2.0 * A)   # one division
+        t = t if neg | (A < 0.0) else np.inf
+        t = np.inf if disc < 0.0 else t
+        t = 0.0 if C <= 0.0 else t
+        se = SE[k]
+        ok = OK[k]
+        S[k] = s + t if ok & (t <= se) else (-(s + se) if ok else -s0)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_texture(X0, Y0, DX, DY, CZ, S, n, P, Q, W, IDX, U, V, DEP):
+    """Stage 1 of shading (vectorises): the texel cell and weights at each hit, depth."""
+    for k in range(n):
+        s0 = S[k]
+        fin = s0 < np.inf
+        s = s0 if fin else 0.0
+        X = X0 + s * DX[k]
+        Y = Y0 + s * DY[k]
+        i = int(min(max(X, 0.0), P - 1.0))
+        j = int(min(max(Y, 0.0), Q - 1.0))
+        IDX[k] = i * W + j
+        U[k] = min(max(X - i, 0.0), 1.0)
+        V[k] = min(max(Y - j, 0.0), 1.0)
+        DEP[k] = s * CZ[k] if fin else np.inf
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_texels(texf, W, IDX, n, C00, C10, C01, C11):
+    """Stage 2 of shading: the four texels (loads only)."""
+    for k in range(n):
+        b = IDX[k]
+        C00[k] = texf[b]
+        C01[k] = texf[b + 1]
+        C10[k] = texf[b + W]
+        C11[k] = texf[b + W + 1]
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_shade(n, U, V, DEP, C00, C10, C01, C11, background, OUT):
+    """Stage 3 of shading (vectorises): bilinear texture, background where there is no hit."""
+    for k in range(n):
+        fu = U[k]
+        fv = V[k]
+        val = ((1.0 - fu) * ((1.0 - fv) * C00[k] + fv * C01[k]) + fu * ((1.0 - fv) * C10[k] + fv * C11[k]))
+        OUT[k] = val if DEP[k] < np.inf else background
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
-def _render(X0, Y0, Z0, R, inv_m, rays, c1, c2, c3, T1, T2, T3, P, Q, H, tex, Mx, Nb, Mn, off, ncols,
+def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex, PY, off, ncols,
             top, gmax, background, order, out_img, out_depth):
-    h = rays.shape[0]
-    w = rays.shape[1]
+    """Render (radiance, depth) into out_img, out_depth: rows of tiles in the given order
+    over the threads; RT is the ray table in sub-tile lanes (_lane_rays)."""
     nty = c1.shape[0]
     ntx = c1.shape[1]
     per = T1 // T2
     per3 = T2 // T3
+    q3 = T3 * T3
+    W = Q + 1
+    Hf = H.ravel()
+    texf = tex.ravel()
     inside = 0.0 <= X0 <= P and 0.0 <= Y0 <= Q
     cos_disc = math.cos(_DISC_MAX_RAD)
     n_lane = T2 * T2
     for it in prange(nty):
         ty = order[it]
-        # per-lane scratch for one sub-tile: the passes over its rays are independent of
-        # each other, so the CPU overlaps rays instead of waiting on one ray's chain
-        LV = np.empty(n_lane, np.int64)
-        LU = np.empty(n_lane, np.int64)
-        LL = np.empty(n_lane, np.int64)
+        # per-lane scratch for one sub-tile: each stage runs over all its rays, so the
+        # loops without loads vectorise and the loads of independent rays overlap
         DX = np.empty(n_lane)
         DY = np.empty(n_lane)
         DD = np.empty(n_lane)
-        CZ = np.empty(n_lane)
         S = np.empty(n_lane)
+        LL = np.empty(n_lane, np.int64)
+        IDX = np.empty(n_lane, np.int64)
+        U = np.empty(n_lane)
+        V = np.empty(n_lane)
+        SE = np.empty(n_lane)
+        DEP = np.empty(n_lane)
+        OK = np.empty(n_lane, np.bool_)
+        C00 = np.empty(n_lane, np.float32)
+        C10 = np.empty(n_lane, np.float32)
+        C01 = np.empty(n_lane, np.float32)
+        C11 = np.empty(n_lane, np.float32)
         for tx in range(ntx):
             cone = c1[ty, tx]
             dd = R[2, 0] * cone[0] + R[2, 1] * cone[1] + R[2, 2] * cone[2]
             disc = dd * cone[4] - math.sqrt(max(1.0 - dd * dd, 0.0)) * cone[5] > cos_disc
-            s1, l1, _g = _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, 0.0, top, top, P, Q, Nb, Mn, off, ncols,
+            s1, l1, _g = _cone_bound(cone, R, X0, Y0, Z0, inv_m, disc, 0.0, top, top, P, Q, PY, off, ncols,
                                      gmax)
             for sty in range(ty * per, min((ty + 1) * per, c2.shape[0])):
                 for stx in range(tx * per, min((tx + 1) * per, c2.shape[1])):
-                    s2, l2, gap = _cone_bound(c2[sty, stx], R, X0, Y0, Z0, inv_m, disc, s1, l1, top, P, Q, Nb, Mn,
+                    s2, l2, gap = _cone_bound(c2[sty, stx], R, X0, Y0, Z0, inv_m, disc, s1, l1, top, P, Q, PY,
                                               off, ncols, gmax)
                     refine = gap > _REFINE_GAP_M
-                    # pass 1: directions and start parameters (from 2 x 2 cones at edges)
-                    n = 0
-                    for qy in range(sty * per3, min((sty + 1) * per3, c3.shape[0])):
-                        for qx in range(stx * per3, min((stx + 1) * per3, c3.shape[1])):
-                            s3, l3 = s2, l2
-                            if refine:
-                                s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
-                                                         Q, Nb, Mn, off, ncols, gmax)
-                            for v in range(qy * T3, min((qy + 1) * T3, h)):
-                                for u in range(qx * T3, min((qx + 1) * T3, w)):
-                                    a = np.float64(rays[v, u, 0])
-                                    b = np.float64(rays[v, u, 1])
-                                    c = np.float64(rays[v, u, 2])
-                                    dd = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
-                                    LV[n] = v
-                                    LU[n] = u
-                                    LL[n] = l3
-                                    DX[n] = (R[0, 0] * a + R[0, 1] * b + R[0, 2] * c) * inv_m
-                                    DY[n] = (R[1, 0] * a + R[1, 1] * b + R[1, 2] * c) * inv_m
-                                    DD[n] = dd
-                                    CZ[n] = c
-                                    S[n] = s3 / dd if disc else s3
-                                    n += 1
-                    # pass 2: the patch under the start point (most rays hit there)
-                    for k in range(n):
-                        S[k] = _first_patches(X0, Y0, Z0, DX[k], DY[k], DD[k], S[k], P, Q, H)
-                    # pass 3: the others march on
-                    for k in range(n):
+                    RL = RT[sty, stx]
+                    _lane_directions(R, inv_m, RL, DX, DY, DD, n_lane)
+                    # start parameters per quad (4 x 4 cones where the 8 x 8 one stopped at an edge)
+                    for q in range(per3 * per3):
+                        qy = sty * per3 + q // per3
+                        qx = stx * per3 + q % per3
+                        s3, l3 = s2, l2
+                        if refine and qy < c3.shape[0] and qx < c3.shape[1]:
+                            s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
+                                                     Q, PY, off, ncols, gmax)
+                        for k in range(q * q3, (q + 1) * q3):
+                            S[k] = s3 / DD[k] if disc else s3
+                            LL[k] = l3
+                    # the patch under the start point (most rays hit there)
+                    _lane_patches(X0, Y0, DX, DY, S, n_lane, P, Q, W, IDX, U, V, SE, OK)
+                    _lane_prefetch(texf, W, IDX, n_lane)
+                    _lane_corners(Hf, W, IDX, n_lane, C00, C10, C01, C11)
+                    _lane_roots(Z0, DX, DY, DD, S, n_lane, U, V, SE, OK, C00, C10, C01, C11)
+                    # the others try the next patches, then march on
+                    for k in range(n_lane):
                         sk = S[k]
                         if sk < 0.0:
-                            S[k] = _march_ray(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, LL[k], top, P, Q, H, Mx, Mn,
-                                              off, ncols, gmax, inside)
-                    # pass 4: depth and texture
-                    for k in range(n):
-                        sk = S[k]
-                        v = LV[k]
-                        u = LU[k]
-                        if sk == np.inf:
-                            out_img[v, u] = background
-                            out_depth[v, u] = np.inf
-                            continue
-                        out_depth[v, u] = sk * CZ[k]
-                        X = X0 + sk * DX[k]
-                        Y = Y0 + sk * DY[k]
-                        i = min(max(int(X), 0), P - 1)
-                        j = min(max(int(Y), 0), Q - 1)
-                        fu = min(max(X - i, 0.0), 1.0)
-                        fv = min(max(Y - j, 0.0), 1.0)
-                        out_img[v, u] = ((1.0 - fu) * ((1.0 - fv) * tex[i, j] + fv * tex[i, j + 1])
-                                         + fu * ((1.0 - fv) * tex[i + 1, j] + fv * tex[i + 1, j + 1]))
+                            sk = _first_patches(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, P, Q, H)
+                            if sk < 0.0:
+                                sk = _march_ray(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, LL[k], top, P, Q, H, PY,
+                                                off, ncols, gmax, inside)
+                            S[k] = sk
+                    # depth and texture
+                    _lane_texture(X0, Y0, DX, DY, RL[2], S, n_lane, P, Q, W, IDX, U, V, DEP)
+                    _lane_texels(texf, W, IDX, n_lane, C00, C10, C01, C11)
+                    _lane_shade(n_lane, U, V, DEP, C00, C10, C01, C11, background, SE)   # SE is free now
+                    for q in range(per3 * per3):
+                        v0 = sty * T2 + (q // per3) * T3
+                        u0 = stx * T2 + (q % per3) * T3
+                        for ly in range(T3):
+                            v = v0 + ly
+                            if v >= h:
+                                break
+                            k0 = q * q3 + ly * T3
+                            for lx in range(min(T3, w - u0)):
+                                out_img[v, u0 + lx] = SE[k0 + lx]
+                                out_depth[v, u0 + lx] = DEP[k0 + lx]
+
+
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_rays(rays, T2, T3):
+    """The ray table in sub-tile lanes: (sub-tile row, column, xyz, lane) float64, lanes
+    quad by quad, each quad row by row; pixels past the image edge repeat the edge ray."""
+    h = rays.shape[0]
+    w = rays.shape[1]
+    nsy = (h + T2 - 1) // T2
+    nsx = (w + T2 - 1) // T2
+    per3 = T2 // T3
+    q3 = T3 * T3
+    out = np.empty((nsy, nsx, 3, T2 * T2))
+    for sty in prange(nsy):
+        for stx in range(nsx):
+            for k in range(T2 * T2):
+                q = k // q3
+                r = k % q3
+                v = min(sty * T2 + (q // per3) * T3 + r // T3, h - 1)
+                u = min(stx * T2 + (q % per3) * T3 + r % T3, w - 1)
+                for c in range(3):
+                    out[sty, stx, c, k] = rays[v, u, c]
+    return out
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
@@ -609,7 +778,7 @@ class HeightFieldRenderer:
         self._H = np.ascontiguousarray(world.height_m, dtype=np.float32)
         self._tex = np.ascontiguousarray(world.texture, dtype=np.uint8)
         self._build_pyramid()
-        self._cone_cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cone_cache: dict[int, tuple[np.ndarray, ...]] = {}
 
     def _build_pyramid(self):
         h = self._H
@@ -633,9 +802,12 @@ class HeightFieldRenderer:
         sizes = [m.size for m in mxs]
         self._off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self._ncols = np.array([m.shape[1] for m in mxs], dtype=np.int64)
-        self._Mx = np.concatenate([m.ravel() for m in mxs]).astype(np.float32)
-        self._Nb = np.concatenate([m.ravel() for m in nbs]).astype(np.float32)
-        self._Mn = np.concatenate([m.ravel() for m in mns]).astype(np.float32)
+        # per block: maximum, minimum, neighbourhood maximum (and a pad): one cache line
+        self._PY = np.zeros((int(sum(sizes)), 4), np.float32)
+        self._PY[:, 0] = np.concatenate([m.ravel() for m in mxs])
+        self._PY[:, 1] = np.concatenate([m.ravel() for m in mns])
+        self._PY[:, 2] = np.concatenate([m.ravel() for m in nbs])
+        self._PY[:, 3] = self._PY[:, 0]
         self._top = len(mxs) - 1
         self._gmax = float(mxs[-1][0, 0])
         self.levels = len(mxs)
@@ -646,7 +818,8 @@ class HeightFieldRenderer:
         if hit is not None and hit[0] is rays:
             return hit[1:]
         r = np.ascontiguousarray(rays, dtype=np.float32)
-        cones = (_cones(r, self.tile), _cones(r, self.subtile), _cones(r, self.quad))
+        cones = (_cones(r, self.tile), _cones(r, self.subtile), _cones(r, self.quad),
+                 _lane_rays(r, self.subtile, self.quad))
         if len(self._cone_cache) > 16:
             self._cone_cache.clear()
         self._cone_cache[key] = (rays,) + cones
@@ -660,7 +833,7 @@ class HeightFieldRenderer:
         p = np.asarray(p_cam_ned, dtype=np.float64).reshape(3)
         if rays.ndim != 3 or rays.shape[2] != 3 or rays.dtype != np.float32:
             raise CameraError(f"renderer: rays must be an (H, W, 3) float32 table, got {rays.shape} {rays.dtype}")
-        c1, c2, c3 = self._tile_cones(rays)
+        c1, c2, c3, lanes = self._tile_cones(rays)
         w = self.world
         inv_m = 1.0 / w.m_per_px
         X0 = (p[0] - w.north0_m) * inv_m
@@ -672,8 +845,9 @@ class HeightFieldRenderer:
         # blocks): cost varies with the view, the sky is cheap, the near ground is not
         k = numba.get_num_threads()
         order = np.concatenate([np.arange(j, c1.shape[0], k) for j in range(k)]).astype(np.int64)
-        _render(X0, Y0, -p[2], R, inv_m, rays, c1, c2, c3, self.tile, self.subtile, self.quad, P, Q,
-                self._H, self._tex, self._Mx, self._Nb, self._Mn, self._off, self._ncols, self._top,
+        _render(X0, Y0, -p[2], R, inv_m, lanes, c1, c2, c3, self.tile, self.subtile, self.quad,
+                rays.shape[0], rays.shape[1], P, Q,
+                self._H, self._tex, self._PY, self._off, self._ncols, self._top,
                 self._gmax, self.background_dn, order, img, depth)
         return img, depth
 

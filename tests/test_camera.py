@@ -246,6 +246,57 @@ def test_render_equals_brute_force_first_hit(cam):
         assert np.abs(ours[fin] - ref[fin]).max() < 1e-4       # float32 depth; in fact ~2e-6 m
 
 
+def brute_depth(world, R, p, rays):
+    """Depth (along camera z) of every ray by _first_hit_brute, started where the ray enters
+    the grid's footprint (the reference starts on the grid)."""
+    H = world.height_m.astype(np.float64)
+    P, Q = H.shape[0] - 1, H.shape[1] - 1
+    X0, Y0, Z0 = (p[0] - world.north0_m) / M, (p[1] - world.east0_m) / M, -p[2]
+    d = rays.reshape(-1, 3).astype(np.float64) @ R.T
+    out = np.full(len(d), np.inf)
+    for n, (dn, de, dd) in enumerate(d):
+        dX, dY = dn / M, de / M
+        s_in, s_out = 0.0, np.inf
+        for o, dv, hi in ((X0, dX, P), (Y0, dY, Q)):
+            if dv != 0.0:
+                a, b = -o / dv, (hi - o) / dv
+                s_in, s_out = max(s_in, min(a, b)), min(s_out, max(a, b))
+            elif not 0.0 <= o <= hi:
+                s_in = np.inf
+        if s_in < s_out:
+            out[n] = s_in + _first_hit_brute(X0 + s_in * dX, Y0 + s_in * dY, Z0 - s_in * dd, dX, dY, dd, H)
+    return out.reshape(rays.shape[:2]) * rays[..., 2]
+
+
+@pytest.mark.parametrize("where", ["outside", "partial-tiles", "other-tiles"])
+def test_render_equals_brute_force_elsewhere(cam, where):
+    """The same comparison from a camera outside the world's footprint (rays enter through
+    its edge), for a ray table that is not a whole number of tiles, and with other tile
+    sizes (4 x 4 tiles split into 2 x 2 at edges)."""
+    world = rich_world(seed=7)
+    rays = cam.ray_table()
+    kw = {}
+    if where == "outside":            # 1.5 m off the corner of least north and east, looking in and down
+        z = np.array([1.0, 1.0, 1.0]) / math.sqrt(3.0)
+        x = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2.0)
+        R = np.column_stack([x, np.cross(z, x), z])
+        p = np.array([world.north0_m - 1.5, world.east0_m - 1.5, -3.0])
+        rays = rays[::5, ::5].copy()
+    elif where == "partial-tiles":
+        R, p = rot([0.3, 1.0, 0.1], 30.0) @ rot([0, 0, 1], -50) @ R_DOWN, np.array([-1.0, 2.0, -9.0])
+        rays = rays[3:170:3, 5:301:3].copy()          # 56 x 99 rays
+    else:
+        R, p = rot([0.3, 1.0, 0.1], 30.0) @ rot([0, 0, 1], 20) @ R_DOWN, np.array([1.0, -2.0, -5.0])
+        rays = rays[::4, ::4].copy()
+        kw = dict(tile=8, subtile=4, quad=2)
+    _, depth = HeightFieldRenderer(world, **kw).render(R, p, rays)
+    ref = brute_depth(world, R, p, rays)
+    assert np.array_equal(np.isinf(depth), np.isinf(ref))
+    fin = np.isfinite(ref)
+    assert fin.mean() > 0.3
+    assert np.abs(depth[fin] - ref[fin]).max() < 1e-4
+
+
 def test_single_and_multi_threaded_renders_agree(cam):
     world = rich_world()
     r = HeightFieldRenderer(world)

@@ -1,4 +1,4 @@
-"""Camera rendering cost: ms per frame (mean, p95) and frames/s for the downward camera
+"""Camera rendering cost: ms per frame (mean, median, p95) and frames/s for the downward camera
 (cam0, 752x480) and the forward stereo pair (cam1 + cam2), on one core and on all cores,
 at 3 m and 15 m above the terrain, and whether three vehicles' cam0 at 30 Hz fit in one core.
 
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     print(f"world {world.shape[1]}x{world.shape[0]} cells ({world.m_per_px * 100:.0f} cm/px), "
           f"built in {t_world:.1f} s; pyramid {renderer.levels} levels in {t_pyr:.2f} s; "
           f"first render (JIT or cache load) {t_first:.1f} s; {cores} cores")
-    print(f"{'case':<34s} {'threads':>7s} {'mean ms':>8s} {'p95 ms':>8s} {'frames/s':>9s}")
+    print(f"{'case':<34s} {'threads':>7s} {'mean ms':>8s} {'med ms':>8s} {'p95 ms':>8s} {'frames/s':>9s}")
     single = {}
     for altitude in (3.0, 15.0):
         body = poses(world, altitude, args.frames, args.seed)
@@ -119,8 +119,8 @@ def main(argv=None) -> int:
                 ts = time_case(renderer, rl, pl) * 1e3
                 numba.set_num_threads(cores)
                 label = f"{name}, {altitude:g} m"
-                print(f"{label:<34s} {threads:>7d} {ts.mean():8.1f} {np.percentile(ts, 95):8.1f} "
-                      f"{1e3 / ts.mean():9.1f}")
+                print(f"{label:<34s} {threads:>7d} {ts.mean():8.1f} {np.median(ts):8.1f} "
+                      f"{np.percentile(ts, 95):8.1f} {1e3 / ts.mean():9.1f}")
                 if threads == 1 and name.startswith("mono"):
                     single[altitude] = ts.mean()
 

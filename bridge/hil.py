@@ -38,6 +38,8 @@ BARO_BITS = 0x200 | 0x800 | 0x1000     # abs pressure, pressure altitude, temper
 LOCKSTEP_FLAG = 1
 GPS_EPOCH_US = 1_767_225_600_000_000    # 2026-01-01T00:00:00Z: HIL_GPS time_usec is read as UTC
 
+COLLISION_DEPTH_M = 0.3      # the world's surface this far above the landing gear: a flight into a structure
+
 # worst-case MAVLink 2 frame sizes on the wire: payload + 10 header + 2 CRC (unsigned)
 _FRAME_BYTES = {name: getattr(mavlink, f"MAVLink_{name.lower()}_message").unpacker.size + 12
                 for name in ("HIL_SENSOR", "HIL_GPS", "HIL_STATE_QUATERNION", "ODOMETRY", "HIL_ACTUATOR_CONTROLS")}
@@ -134,6 +136,8 @@ class HilBridge:
         self.world_offset_ned_m = (0.0, 0.0)                     # this vehicle's origin in the world frame
         self.last_imu = None                                     # the IMU reading sent in the last HIL_SENSOR
         self.cameras = None                                      # bridge.camera_rig.CameraRig: frames on sim time
+        self.collisions = 0                                      # flights into the world's structures
+        self._in_collision = False
         self._scheduled: list[tuple[int, int, int]] = []
         self.state: FdmState = fdm.state()
 
@@ -263,12 +267,28 @@ class HilBridge:
         if self.world is not None:
             n0, e0 = self.world_offset_ned_m
             p = self.state.p_ned_m
-            self.fdm.set_terrain_height(self.world.height_at(p[0] + n0, p[1] + e0))
+            h = self.world.height_at(p[0] + n0, p[1] + e0)
+            self._check_collision(h, p)
+            self.fdm.set_terrain_height(h)
         self.fdm.set_motor_commands(self.controls)
         self.fdm.step(self.ticks_per_exchange)
         self.tick += self.ticks_per_exchange
         self.exchanges += 1
         self.awaiting = False
+
+    def _check_collision(self, terrain_m: float, p_ned_m) -> None:
+        """The world's surface under the vehicle above its landing gear by more than a landing
+        squashes it: the vehicle flew into a structure. JSBSim's ground springs then throw it
+        out (there is no crash model), so say so once per collision, and count it."""
+        depth = terrain_m - (-p_ned_m[2] - self.airframe.gear_height_m)
+        if depth > COLLISION_DEPTH_M and not self._in_collision:
+            self._in_collision = True
+            self.collisions += 1
+            log.error("vehicle %d flew into the world at NED (%.1f, %.1f) at t = %.3f s: the surface is %.2f m "
+                      "above its landing gear (no crash model: the physics from here on are not a real crash)",
+                      self.cfg.sysid, p_ned_m[0], p_ned_m[1], self.t_us * 1e-6, depth)
+        elif depth < 0.0:
+            self._in_collision = False
 
     # ------------------------------------------------------------------ silence handling
     def check_peer(self) -> None:

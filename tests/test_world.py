@@ -382,3 +382,23 @@ def test_load_world_folder_errors(world, tmp_path):
         (folder / "world.toml").write_text(text)
         with pytest.raises(WorldError, match=msg):
             load_world_folder(folder)
+
+
+def test_flying_into_a_structure_is_reported_once(caplog):
+    """The world's surface above the landing gear (a flight into a wall or roof): one clear
+    log line and a count, not a silent catapult by the ground springs."""
+    import numpy as np
+    from bridge.world import World
+    from common.config import Scenario
+    from tools.sim import Simulation
+    tex = np.full((401, 401), 120, np.uint8)
+    sim = Simulation(Scenario(duration_s=1.0), gcs_url=None, speed=0)
+    v = sim.vehicles[0]
+    v.bridge.world = World(np.zeros((401, 401), np.float32), tex, 0.02, -4.0, -4.0)
+    sim.run(0.5)
+    assert v.bridge.collisions == 0                           # standing on the pad is no collision
+    v.bridge.world = World(np.full((401, 401), 2.0, np.float32), tex, 0.02, -4.0, -4.0)   # a 2 m block appears
+    sim.run(1.0)
+    assert v.bridge.collisions == 1
+    assert sum("flew into the world" in r.getMessage() for r in caplog.records) == 1
+    assert sim.summary()["vehicles"][0]["collisions"] == 1

@@ -273,7 +273,7 @@ class Simulation:
                  "failures_injected": v.bridge.failure_events,
                  "rotor_failure_detected": None if v.fcu.detected_rotor is None else {
                      "motor": v.fcu.detected_rotor + 1, "t_s": v.fcu.rotor_failure_t_us * 1e-6},
-                 "hil_link": v.bridge.ep.stats()}
+                 "hil_link": v.bridge.ep.stats(), "collisions": v.bridge.collisions}
             if v.cameras is not None:
                 s["camera_frames"] = dict(v.cameras.frames)
                 s["render_wall_s"] = round(v.cameras.render_s, 3)

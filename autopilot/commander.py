@@ -345,9 +345,16 @@ class Commander:
     def _landing_step(self, nav: NavInputs, dt_s: float) -> None:
         cfg = self.cfg
         sp = self.setpoint
-        # velocity-controlled descent: the position setpoint follows the vehicle down
-        self.setpoint = PositionSetpoint((sp.p_ned_m[0], sp.p_ned_m[1], nav.p_ned_m[2]),
-                                         (0.0, 0.0, cfg.land_speed_mps), sp.yaw_rad)
+        if self.position_lost:
+            # PX4's Descend: without a valid position nothing holds it horizontally (level attitude:
+            # chasing a dead-reckoned position runs away with its errors), only the descent rate
+            self.setpoint = PositionSetpoint((math.nan, math.nan, math.nan), (math.nan, math.nan, cfg.land_speed_mps),
+                                             sp.yaw_rad)
+        else:
+            # velocity-controlled descent: the position setpoint follows the vehicle down (from where
+            # it is, if a descent without position comes before)
+            n, e = (sp.p_ned_m[0], sp.p_ned_m[1]) if not math.isnan(sp.p_ned_m[0]) else nav.p_ned_m[:2]
+            self.setpoint = PositionSetpoint((n, e, nav.p_ned_m[2]), (0.0, 0.0, cfg.land_speed_mps), sp.yaw_rad)
         # without aiding the horizontal velocity is dead-reckoned and not to be trusted (PX4 skips
         # its horizontal-movement check when the velocity is invalid)
         still = abs(nav.v_ned_mps[2]) < 0.15 and (self.position_lost

@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 ACCEL_BITS, GYRO_BITS, MAG_BITS = 0x7, 0x38, 0x1C0
 BARO_BITS = 0x200 | 0x800 | 0x1000
 MOCAP_MAX_AGE_S = 0.3
+BARO_AIDED_AGE_S = 0.5               # an external position this fresh: learn the baro's offset, else fuse it
+BARO_OFFSET_TAU_S = 10.0
 SENSOR_MAX_AGE_S = 1.0
 VERSION = (0, 3, 0)                  # flight_sw_version: major.minor.patch, release
 
@@ -81,6 +83,36 @@ class FcuConfig:
     home: Origin = field(default_factory=Origin)   # geodetic point of local NED (0, 0, 0)
     sim_timeout_s: float = 1.0       # report a silent simulator after this much wall time
     state_dir: Path | None = None    # this vehicle's persistent state (parameters, signing key); None = none kept
+
+
+class ImuMean:
+    """Running sums of the IMU readings, so that every link can report the mean since its own
+    previous report in O(1): the difference of the sums now and at that report. Integer time."""
+
+    def __init__(self):
+        self._n = 0
+        self._t = 0                      # sum of the sample times, us
+        self._s = [0.0] * 6              # sums of gyro x y z, accel x y z
+        self._marks: dict[int, tuple[int, int, list[float]]] = {}
+
+    def add(self, t_us: int, gyro, accel) -> None:
+        self._n += 1
+        self._t += int(t_us)
+        s = self._s
+        for i in range(3):
+            s[i] += gyro[i]
+            s[3 + i] += accel[i]
+
+    def since(self, key: int, t_us: int, gyro, accel) -> tuple[int, tuple, tuple]:
+        """(mean time, mean gyro, mean accel) since the last call with `key`; the given reading
+        (at t_us) when nothing has arrived since."""
+        n0, t0, s0 = self._marks.get(key, (0, 0, [0.0] * 6))
+        self._marks[key] = (self._n, self._t, list(self._s))
+        n = self._n - n0
+        if n <= 0:
+            return t_us, tuple(gyro), tuple(accel)
+        m = [(a - b) / n for a, b in zip(self._s, s0)]
+        return (self._t - t0) // n, tuple(m[:3]), tuple(m[3:])
 
 
 class Fcu:
@@ -126,6 +158,8 @@ class Fcu:
         self._tick = 0
         self._gyro = (0.0, 0.0, 0.0)
         self._accel = (0.0, 0.0, -9.80665)
+        self._imu_mean = ImuMean()       # HIGHRES_IMU: the mean of the readings since the last one on a link
+        self._baro_offset_m: float | None = None   # baro altitude of local z = 0, learnt while aided
         self._mag = None
         self._baro = (0.0, 0.0, 0.0)
         self._seen_us = {"imu": -10**12, "mag": -10**12, "baro": -10**12, "gps": -10**12, "mocap": -10**12,
@@ -245,6 +279,8 @@ class Fcu:
             self._seen_us["imu"] = t
         if bits & ACCEL_BITS:
             self._accel = (msg.xacc, msg.yacc, msg.zacc)
+        if bits & GYRO_BITS and bits & ACCEL_BITS:
+            self._imu_mean.add(t, self._gyro, self._accel)
         if bits & MAG_BITS == MAG_BITS:
             self._mag = (msg.xmag, msg.ymag, msg.zmag)
             self.att_est.set_magnetometer(self._mag)
@@ -252,6 +288,7 @@ class Fcu:
         if bits & BARO_BITS == BARO_BITS:
             self._baro = (msg.abs_pressure, msg.pressure_alt, msg.temperature)
             self._seen_us["baro"] = t
+            self._baro_height(msg.pressure_alt)
         n_ticks = 1 if self.t_us < 0 else max(1, (t - self.t_us) // self._tick_us)
         self.t_us = t
         dt = self._tick_us * 1e-6
@@ -261,6 +298,24 @@ class Fcu:
         for s in self.streams:
             s.service(self.t_us)
         self._flush_events()
+
+    def _baro_height(self, alt_m: float) -> None:
+        """The barometer holds the height when nothing else does (PX4's EKF2 always has it): its
+        altitude of the local origin is learnt while an external source aids the position (a
+        low-pass over BARO_OFFSET_TAU_S), and without that source the baro height is fused (not as
+        aiding: the dead-reckoning clock runs on), so that the vertical estimate stays bounded and a
+        failsafe landing is detected."""
+        pe = self.pos_est
+        if not pe.valid:
+            return
+        if pe.age_s < BARO_AIDED_AGE_S:
+            off = alt_m + pe.p_ned_m[2]              # the baro's altitude of local z = 0
+            if self._baro_offset_m is None:
+                self._baro_offset_m = off
+            else:
+                self._baro_offset_m += (off - self._baro_offset_m) / (BARO_OFFSET_TAU_S * self.airframe.sensors.baro.rate_hz)
+        elif self._baro_offset_m is not None:
+            pe.update_height(self._baro_offset_m - alt_m, self.params.get("EKF2_BARO_NOISE"))
 
     def _llp_tick(self, dt: float) -> None:
         self._tick += 1
@@ -633,10 +688,13 @@ class Fcu:
         return ep.mav.vfr_hud_encode(speed, speed, hdg, throttle, self.cfg.home.alt_amsl_m - p[2], -v[2])
 
     def _highres_imu(self, ep):
-        g, a = self._gyro, self._accel
+        """The mean of the gyro and accelerometer readings since this link's previous HIGHRES_IMU,
+        stamped at their mean time (PX4 streams sensor_combined, the IMU integrated over its
+        interval); the newest reading when none has arrived since."""
+        t_us, g, a = self._imu_mean.since(id(ep), max(0, self.t_us), self._gyro, self._accel)
         m = self._mag or (0.0, 0.0, 0.0)
         pa, palt, temp = self._baro
-        return ep.mav.highres_imu_encode(max(0, self.t_us), a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
+        return ep.mav.highres_imu_encode(t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
                                          pa, 0.0, palt, temp, 0x1FFF, 0)
 
     def _battery_status(self, ep):

@@ -282,6 +282,8 @@ DEFINITIONS: tuple[ParamDef, ...] = (
           "Accelerometer bias random walk assumed by the position estimator"),
     _real("EKF2_EVP_NOISE", 0.002, 0.0001, 10.0, "m",
           "Standard deviation of external (motion capture, vision) position measurements"),
+    _real("EKF2_BARO_NOISE", 0.5, 0.01, 15.0, "m",
+          "Standard deviation of the barometric height, fused when no external source aids the position"),
     # --- external vision (the companion's VIO: ODOMETRY / VISION_POSITION_ESTIMATE) --------
     _int("EKF2_EV_CTRL", 15, 0, 15, "",
          "External vision fusion, bitmask: 1 horizontal position, 2 vertical position, 4 velocity, "

@@ -119,6 +119,15 @@ class PositionEstimator:
         p_then, _ = self._past(delay_s)
         return self._fuse(0, p_meas_ned_m, p_then, _per_axis(sigma_m), gate_sd, axes, position=True)
 
+    def update_height(self, z_meas_ned_m: float, sigma_m: float, gate_sd: float = math.inf) -> int:
+        """A height (NED down, m) from a source that is not a position fix (the barometer): fused on
+        the vertical axis without counting as aiding (`age_s` is left as it is). Needs a fix first."""
+        if not self.valid:
+            return 0
+        p_then, _ = self._past(0.0)
+        return self._fuse(0, (math.nan, math.nan, z_meas_ned_m), p_then, _per_axis(sigma_m), gate_sd, (2,),
+                          position=False)
+
     def update_velocity(self, v_meas_ned_mps, sigma_mps, delay_s: float = 0.0, gate_sd: float = math.inf,
                         axes=(0, 1, 2)) -> int:
         """Fuse a velocity; returns the number of axes fused. Needs a position fix first."""

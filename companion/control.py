@@ -158,6 +158,7 @@ class Fallback:
         self.cpu_times_s: list[float] = []
         self.events: list[tuple[float, str]] = []       # (t_s, text) of every switch
         self._good = 0
+        self._overruns = 0
 
     @property
     def limits(self) -> ControlLimits:
@@ -195,7 +196,12 @@ class Fallback:
             self.active = self.fallback_name
             self.switches += 1
             self._good = 0
-            self._report(state.t_s, f"{self.name} -> {self.fallback_name} fallback: {reason}", logging.WARNING)
+            overrun = main.ok and main.command is not None
+            # a failed solve is always worth a warning; overruns (a loaded machine) only the first time
+            level = logging.WARNING if not overrun or not self._overruns else logging.INFO
+            self._overruns += overrun
+            more = " (further overruns are logged at INFO and counted)" if overrun and self._overruns == 1 else ""
+            self._report(state.t_s, f"{self.name} -> {self.fallback_name} fallback: {reason}{more}", level)
         else:
             self._good = self._good + 1 if good else 0
             if self._good >= self.recover_steps:

@@ -65,18 +65,27 @@ def ekf_odometry(mav, t_us: int, ekf: VisualInertialEkf, reset_counter: int = 0)
 
 class OdometrySender:
     """Streams the filter's estimate to the FCU at `rate_hz` on the FCU's clock (microseconds).
-    Sends nothing until the vision world is anchored; steps reset_counter on each filter reset."""
+    Sends nothing until the vision world is anchored (with `require_anchor`; without, from the
+    filter's alignment on: its inertial estimate); steps reset_counter on each filter reset."""
 
-    def __init__(self, endpoint: MavEndpoint, ekf: VisualInertialEkf, rate_hz: int = 50):
+    def __init__(self, endpoint: MavEndpoint, ekf: VisualInertialEkf, rate_hz: int = 50, *,
+                 require_anchor: bool = True):
         self.ep = endpoint
         self.ekf = ekf
+        self.require_anchor = require_anchor
         self._due = Every(rate_hz)
         self._resets = ekf.health.resets
         self.reset_counter = 0
         self.sent = 0
 
     def spin(self, t_us: int) -> bool:
-        if not self._due.due(t_us) or not self.ekf.anchored:
+        if not self._due.due(t_us):
+            return False
+        return self.send(t_us)
+
+    def send(self, t_us: int) -> bool:
+        """One ODOMETRY now (off the schedule), if the filter has an estimate to give."""
+        if not self.ekf.initialised or (self.require_anchor and not self.ekf.anchored):
             return False
         if self.ekf.health.resets != self._resets:
             self._resets = self.ekf.health.resets

@@ -148,8 +148,22 @@ def test_fallback_switches_are_counted_and_logged(caplog):
     assert texts[0].startswith("MPC -> PID fallback: QP failed") and texts[1].startswith("PID -> MPC")
     assert any("MPC -> PID fallback" in r.message for r in caplog.records if r.levelno == logging.WARNING)
     # a budget of zero: every step is an overrun
-    fb = Fallback(_Scripted(lambda t: False), pid, budget_s=0.0)
+    fb = Fallback(_Scripted(lambda t: False), pid, budget_s=0.0, recover_steps=1)
     assert fb.update(_state(1.0), _Hold([0, 0, -2])).source == "PID" and "budget" in fb.events[0][1]
+
+
+def test_overruns_warn_once_and_are_counted(caplog):
+    """A loaded machine makes the NMPC overrun now and then: the first overrun is a warning, the
+    rest are logged at INFO (the command line stays quiet) and counted; failed solves always warn."""
+    pid = PositionPid(AF.mass_kg, DRAG, LIMITS)
+    fb = Fallback(_Scripted(lambda t: 3.0 <= t < 3.1), pid, budget_s=0.0, recover_steps=1)
+    caplog.set_level(logging.INFO, logger="companion.control")
+    for k in range(200):
+        fb.update(_state(0.02 * k), _Hold([0, 0, -2]))
+        fb.budget_s = 0.0 if k % 2 == 0 and k < 140 else 1.0     # an overrun every other step, then none
+    warnings = [r.message for r in caplog.records if r.levelno == logging.WARNING]
+    assert fb.switches > 50
+    assert len(warnings) == 1 + 1 and "further overruns" in warnings[0] and "QP failed" in warnings[1]
 
 
 def test_the_node_lowers_its_thrust_ceiling_when_the_fcu_reports_a_rotor_failure():
@@ -320,7 +334,7 @@ def test_offboard_position_setpoints_are_followed():
     (["--trajectory", "circle"], "unknown trajectory 'circle'"),
     (["--trajectory", "{bad}"], "bad.plan: neither a QGroundControl .plan"),
     (["--trajectory", "{missing}"], "not found"),
-    (["--nav", "vision"], "--nav vision is not yet available"),
+    (["--nav", "gps"], "--nav gps: unknown"),
     (["--controller", "lqr"], "--controller lqr: unknown"),
 ])
 def test_sfly_fly_bad_input_is_one_line_and_exit_1(tmp_path, args, message):

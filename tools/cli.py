@@ -269,6 +269,7 @@ def cmd_vo(args) -> int:
 # --------------------------------------------------------------------------- fly
 def cmd_fly(args) -> int:
     from tools.fly import FlyOptions, fly, summary_line
+    from tools.vision_flight import summary_line as vision_summary_line
 
     sc = _load_scenario(args) if args.scenario else None
     opts = FlyOptions(nav=args.nav, controller=args.controller, trajectory=args.trajectory,
@@ -276,7 +277,7 @@ def cmd_fly(args) -> int:
                       budget_ms=args.budget_ms, scenario=sc)
     out = Path(args.out)
     r = fly(out, opts)
-    print(summary_line(r))
+    print(vision_summary_line(r) if args.nav == "vision" else summary_line(r))
     print(f"run folder: {out}")
     return 0
 
@@ -344,10 +345,14 @@ def build_parser() -> argparse.ArgumentParser:
     o.set_defaults(func=cmd_vo)
 
     f = sub.add_parser("fly", help="follow a trajectory with the companion's position controller (NMPC or PID)")
-    f.add_argument("--nav", default="mocap", help="navigation source: mocap (vision: not yet available)")
+    f.add_argument("--nav", default="mocap",
+                   help="navigation source: mocap (motion capture), or vision (the companion's VO + EKF alone: "
+                        "no GPS, no motion capture, cam0 over the scenario's world, default the firefighter area)")
     f.add_argument("--controller", default="mpc", help="mpc (NMPC, PID fallback) or pid")
-    f.add_argument("--trajectory", default="figure8",
-                   help="figure8, or a file: .plan / .waypoints (QGroundControl mission) or .csv (north, east, down)")
+    f.add_argument("--trajectory",
+                   help="figure8 (default with --nav mocap), loops (default with --nav vision: 5 loops round the "
+                        "equipment hall, 372 m), short (vision, 24 m), or a file: .plan / .waypoints "
+                        "(QGroundControl mission) or .csv (north, east, down)")
     f.add_argument("--out", required=True, help="run folder to write")
     f.add_argument("--seed", type=int, help="sensor noise seed (default 1)")
     f.add_argument("--duration", type=float, help="simulated seconds (default: take-off, the trajectory, landing)")

@@ -22,20 +22,26 @@ from common.config import PlanStep, Scenario, SensorSwitches
 from common.errors import SflyError
 from common.links import memory_pair
 from common.mavlink_io import MavEndpoint
+from tools.vision_flight import check_path
 
 log = logging.getLogger(__name__)
 
 CONTROLLERS = ("mpc", "pid")
-NAVS = ("mocap",)
+NAVS = ("mocap", "vision")
 TAKEOFF_ALT_M = 2.0
 START_AFTER_S = 6.0
+# vision: the filter aligns on the pad first (the FCU can arm once it has a position), the VO
+# initialises in the climb, the node takes over in the air
+VISION_ARM_S, VISION_TAKEOFF_S = 2.0, 2.5
+VISION_TAKEOFF_ALT_M = 3.0
+VISION_START_AFTER_S = 7.0
 
 
 @dataclasses.dataclass(frozen=True)
 class FlyOptions:
     nav: str = "mocap"
     controller: str = "mpc"
-    trajectory: str = "figure8"
+    trajectory: str | None = None            # None: figure8 (--nav mocap), loops (--nav vision)
     seed: int = 1
     duration_s: float | None = None          # None: the whole reference, the hold and the landing
     budget_ms: float = 10.0                  # MPC solve budget before the PID takes the step (half the period)
@@ -44,12 +50,11 @@ class FlyOptions:
     rotor_failure_declared: bool = False     # tell the controller at take-over that a rotor is gone
     scenario: Scenario | None = None
     tlog: bool = True                        # companion.tlog in the run folder
+    vision_stop_s: float | None = None       # --nav vision: stop the vision node then (the FCU's failsafe)
+    vision: object | None = None             # companion.vision_nav.VisionNavConfig; None = defaults
 
 
 def check_options(o: FlyOptions) -> None:
-    if o.nav == "vision":
-        raise SflyError("--nav vision is not yet available (visual navigation comes with a later issue); "
-                        "use --nav mocap")
     if o.nav not in NAVS:
         raise SflyError(f"--nav {o.nav}: unknown (known: {', '.join(NAVS)})")
     if o.controller not in CONTROLLERS:
@@ -87,6 +92,38 @@ def fly(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, name
     return fly_run(out, options, plan=plan, name=name)[0]
 
 
+def trajectory_name(o: FlyOptions) -> str:
+    if o.trajectory:
+        return o.trajectory
+    return "loops" if o.nav == "vision" else "figure8"
+
+
+def _scenario(o: FlyOptions) -> Scenario:
+    """The flight's scenario: motion capture on (--nav mocap), or GPS and motion capture off and
+    a world with cam0 (--nav vision; the scenario's world, default the firefighter area)."""
+    base = o.scenario or Scenario()
+    sensors = base.sensors if o.scenario else SensorSwitches()
+    if o.nav == "mocap":
+        return dataclasses.replace(base, seed=o.seed, vehicles=1, sensors=dataclasses.replace(sensors, mocap=True),
+                                   plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", TAKEOFF_ALT_M))).validate()
+    cameras = base.cameras if "cam0" in base.cameras else ("cam0",) + tuple(base.cameras)
+    return dataclasses.replace(base, seed=o.seed, vehicles=1,
+                               sensors=dataclasses.replace(sensors, mocap=False, gps=False),
+                               world=base.world or "firefighter", cameras=cameras,
+                               plan=(PlanStep(VISION_ARM_S, "arm"),
+                                     PlanStep(VISION_TAKEOFF_S, "takeoff", VISION_TAKEOFF_ALT_M))).validate()
+
+
+@dataclasses.dataclass
+class Flight:
+    """What `run_flight` gives back: the figures, the nodes and the simulation."""
+    results: dict
+    node: object                     # companion.offboard_control.OffboardControlNode
+    nav_node: object | None          # companion.vision_nav.VisionNavNode (--nav vision)
+    sim: object                      # tools.sim.Simulation (finished)
+    truth: np.ndarray                # (t, p, q_wxyz) at 100 Hz
+
+
 def fly_run(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, name: str | None = None,
             controller=None, setpoint_input=None, on_step=None):
     """`fly`, returning (tracking figures, the companion node). `plan` overrides
@@ -94,27 +131,47 @@ def fly_run(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, 
     `controller` replaces the one `options.controller` names (any PositionControl);
     `setpoint_input` is the endpoint a SetpointPlan's setpoints arrive on; `on_step(t_s)` runs after
     every HIL exchange (a setpoint producer, say)."""
+    f = run_flight(out, options, plan=plan, name=name, controller=controller, setpoint_input=setpoint_input,
+                   on_step=on_step)
+    return f.results, f.node
+
+
+def run_flight(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, name: str | None = None,
+               controller=None, setpoint_input=None, on_step=None) -> Flight:
+    """The flight of `fly_run`, returning everything. With --nav vision the figures hold the
+    navigation figures under "navigation" (to the end of the reference, or to `vision_stop_s`) and
+    the vision node's under "vision_node"."""
     from autopilot.telemetry import ONBOARD_RATES_HZ
     from common.tlog import TlogWriter
     from companion.offboard_control import OffboardConfig, OffboardControlNode
     from tools.sim import Simulation
 
     check_options(options)
-    base = options.scenario or Scenario()
-    home = base.origin
+    vision = options.nav == "vision"
+    sc = _scenario(options)
+    home = sc.origin
+    traj_name = trajectory_name(options)
     ref_s = None
+    path = None
     if plan is None:
-        plan, ref_s = build_plan(options.trajectory, home)
+        if vision:
+            plan, ref_s, path = _vision_plan(traj_name, home)
+        else:
+            plan, ref_s = build_plan(traj_name, home)
+    start_after_s = VISION_START_AFTER_S if vision else START_AFTER_S
     # rough length of the flight: take-off, hand-over, the reference, hold, land
     ref_guess = ref_s if ref_s is not None else 60.0
-    land_s = START_AFTER_S + 1.0 + ref_guess + 3.0
-    sc = dataclasses.replace(base, seed=options.seed, vehicles=1,
-                             sensors=dataclasses.replace(base.sensors if options.scenario else SensorSwitches(),
-                                                         mocap=True),
-                             plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", TAKEOFF_ALT_M))).validate()
+    land_s = start_after_s + 1.0 + ref_guess + 3.0
     sim = Simulation(sc, gcs_url=None, out_dir=out, speed=0)
     v = sim.vehicles[0]
     af = sim.airframe
+    nav_node = _attach_vision(sim, v, options) if vision else None
+    if path is not None and sim.world is not None:
+        # the minimum-snap trajectory from the take-off point, sampled: it is what is flown
+        p_planned = plan.waypoints.trajectory((0.0, 0.0, -VISION_TAKEOFF_ALT_M), 0.0, plan.accel_max_mps2)
+        s = p_planned.sample(np.linspace(0.0, p_planned.duration_s, max(2, int(p_planned.duration_s * 20))))
+        clearance = check_path(s.p_ned_m, sim.world, world_offset_ned_m=v.offset_ned_m[:2])
+        planned_m = float(np.sum(np.linalg.norm(np.diff(s.p_ned_m, axis=0), axis=1)))
     built, rate_hz = build_controller(options, af)
     controller = controller or built
     a, b = memory_pair("companion")
@@ -122,39 +179,60 @@ def fly_run(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, 
     v.fcu.add_link(MavEndpoint(b, sysid=v.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
     node = OffboardControlNode(MavEndpoint(a, sysid=v.sysid, compid=191, tlog=tlog, clock_us=sim.clock_us), v.sysid,
                                controller, plan, thrust_max_total_n=af.thrust_max_total_n, n_rotors=len(af.rotors),
-                               cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=START_AFTER_S),
+                               cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=start_after_s),
                                setpoint_input=setpoint_input)
     if options.rotor_failure_declared:
         node.declare_rotor_failure()
     step_us = 1_000_000 // sc.hil_rate_hz
     limit_s = options.duration_s
     land_sent = False
+    flown = False
     t0 = time.monotonic()
     try:
         while True:
             t_s = sim.t_us * 1e-6
             if limit_s is not None and t_s >= limit_s:
                 break
-            if node.phase == "done" and not land_sent:
-                land_at = t_s + 0.5
+            if node.phase == "done" and not land_sent and options.vision_stop_s is None:
+                land_at = t_s + 0.5             # (with the vision stopped, the FCU's failsafe lands it)
                 v.pilot.plan.append(PlanStep(land_at, "land"))
                 land_sent = True
-            if land_sent and not v.bridge.armed:
-                break
+            flown |= not v.fcu.commander.landed
+            if (land_sent or flown) and not v.bridge.armed:
+                break                                   # landed and disarmed (after the plan, or a failsafe)
             if limit_s is None and t_s > land_s + 60.0:
                 log.error("flight did not finish by %.0f s: stopping", t_s)
                 break
+            if nav_node is not None and options.vision_stop_s is not None and t_s >= options.vision_stop_s \
+                    and not nav_node.stopped:
+                nav_node.stop()
+                v.bridge.cameras = None                 # the camera is gone with it: nothing more to render
             sim.run((sim.t_us + step_us) * 1e-6)
             if on_step is not None:
                 on_step(sim.t_us * 1e-6)
+            if nav_node is not None:
+                nav_node.spin()
             node.spin()
     finally:
         wall_s = time.monotonic() - t0
         sim.wall_s = wall_s                 # run() was called once per exchange: the whole loop's wall time
-        results = tracking_results(node, controller, v.record.truth_array())
+        truth = v.record.truth_array()
+        results = tracking_results(node, controller, truth)
         results["wall_time_s"] = wall_s
         results["controller"] = options.controller
-        results["trajectory"] = name or options.trajectory
+        results["trajectory"] = name or traj_name
+        results["nav"] = options.nav
+        if nav_node is not None:
+            from tools.vision_flight import navigation_results
+            end_s = node.finished_s if options.vision_stop_s is None else options.vision_stop_s
+            results["navigation"] = navigation_results(nav_node, truth, end_s)
+            results["navigation_to_landing"] = navigation_results(nav_node, truth)
+            results["vision_node"] = nav_node.summary()
+            if path is not None:
+                results["path"] = {"name": path.name, "description": path.description,
+                                   "planned_length_m": planned_m, "planned_duration_s": p_planned.duration_s,
+                                   "min_clearance_m": float(clearance["min_clearance_m"]),
+                                   "footprint_margin_m": float(clearance["footprint_margin_m"])}
         summary = sim.finish({"tracking": results} if out is not None else None)
         if tlog is not None:
             tlog.close()
@@ -162,12 +240,56 @@ def fly_run(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=None, 
             write_reference_tum(out / "reference.tum", node)
             try:
                 from tools.plots import plot_tracking
-                plot_tracking(out / "tracking.png", node, v.record.truth_array(), results)
+                plot_tracking(out / "tracking.png", node, truth, results)
             except Exception as exc:        # a plotting failure must not lose the run folder
                 log.error("could not plot the tracking: %s", exc)
+            if nav_node is not None:
+                _write_vision(out, nav_node, truth, results)
     results["sim_time_s"] = summary["sim_time_s"]
     results["landed"] = not summary["vehicles"][0]["armed_at_end"]
-    return results, node
+    results["real_time_factor"] = summary["sim_time_s"] / wall_s if wall_s > 0 else math.inf
+    return Flight(results, node, nav_node, sim, truth)
+
+
+def _vision_plan(traj_name: str, home):
+    """A named vision path (tools.vision_flight: minimum snap through its waypoints from where the
+    vehicle is), or any trajectory `build_plan` knows (figure8 at the take-off height, a file)."""
+    from companion.offboard_control import WaypointPlan
+    from companion.trajectory import Waypoints
+    from tools.vision_flight import VISION_PATHS, vision_path
+    if traj_name in VISION_PATHS:
+        path = vision_path(traj_name)
+        wp = Waypoints(path.points_ned_m, np.zeros(len(path.points_ned_m)), path.speed_mps)
+        plan = WaypointPlan(wp)
+        ref_s = plan.waypoints.trajectory((0.0, 0.0, -VISION_TAKEOFF_ALT_M), 0.0, plan.accel_max_mps2).duration_s
+        return plan, ref_s, path
+    plan, ref_s = build_plan(traj_name, home)
+    return plan, ref_s, None
+
+
+def _attach_vision(sim, v, options: FlyOptions):
+    """The vision node on its own companion link: cam0 from the sim's in-process queue."""
+    from autopilot.telemetry import ONBOARD_RATES_HZ
+    from pymavlink.dialects.v20 import development as mavlink
+    from companion.camera import SimulatorSource
+    from companion.vision_nav import VisionNavConfig, VisionNavNode
+    cam = next(c for c in sim.camera_specs if c.name == "cam0")
+    a, b = memory_pair("vision")
+    v.fcu.add_link(MavEndpoint(b, sysid=v.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
+    ep = MavEndpoint(a, sysid=v.sysid, compid=mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    node = VisionNavNode(ep, v.sysid, SimulatorSource(queue=v.frames), cam, gear_height_m=sim.airframe.gear_height_m,
+                         cfg=options.vision or VisionNavConfig())
+    return node
+
+
+def _write_vision(out: Path, nav_node, truth: np.ndarray, results: dict) -> None:
+    from tools.vision_flight import write_estimate_tum
+    write_estimate_tum(out / "estimate.tum", nav_node)
+    try:
+        from tools.plots import plot_vision_navigation
+        plot_vision_navigation(out, nav_node, truth, results)
+    except Exception as exc:                # a plotting failure must not lose the run folder
+        log.error("could not plot the navigation: %s", exc)
 
 
 def tracking_results(node, controller, truth: np.ndarray) -> dict:

@@ -253,3 +253,102 @@ def plot_tracking(path: Path, node, truth: np.ndarray, results: Mapping | None =
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     return path
+
+
+def plot_vision_navigation(folder: Path, node, truth: np.ndarray, results: Mapping | None = None) -> list[Path]:
+    """The vision-only flight as the paper shows it: `estimate_axes.png` (Fig. 13: the filter's
+    position estimate against ground truth per axis, and the error), `scale.png` (Fig. 14: the
+    visual scale estimate with its 3-sigma band against the VO's true scale over sliding windows)
+    and `top_view.png` (Fig. 15: both paths seen from above). `node` is a companion
+    VisionNavNode; `truth` rows (t, p, q_wxyz)."""
+    from tools.vision_flight import _interp_truth, estimate_array, scale_truth
+    folder = Path(folder)
+    est = estimate_array(node)
+    nav = (results or {}).get("navigation", {})
+    out = []
+    # Fig. 13
+    fig = Figure(figsize=(10.0, 8.0), dpi=DPI)
+    FigureCanvasAgg(fig)
+    axes = [fig.add_subplot(4, 1, i + 1) for i in range(4)]
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
+    if len(est) and len(truth):
+        t = est[:, 0]
+        win = (truth[:, 0] >= t[0] - 1.0) & (truth[:, 0] <= t[-1])
+        for i, (name, sign) in enumerate((("north", 1), ("east", 1), ("altitude", -1))):
+            ax = axes[i]
+            ax.plot(truth[win, 0], sign * truth[win, 1 + i], color="black", lw=1.0, label="ground truth")
+            ax.plot(t, sign * est[:, 1 + i], "--", color=_AXIS_COLOURS[name], lw=1.2, label="vision estimate")
+            ax.set_ylabel(f"{name} (m)")
+            ax.legend(fontsize=8, frameon=False, loc="upper left")
+            ax.grid(True, alpha=0.3)
+        err = est[:, 1:4] - _interp_truth(truth, t)
+        axes[3].plot(t, np.linalg.norm(err, axis=1), color="tab:red", lw=1.0, label="|error|")
+        axes[3].plot(t, np.linalg.norm(err[:, :2], axis=1), color="tab:purple", lw=0.8, label="horizontal")
+        axes[3].set_ylabel("error (m)")
+        axes[3].legend(fontsize=8, frameon=False, loc="upper left")
+        axes[3].grid(True, alpha=0.3)
+    else:
+        for ax in axes:
+            _no_data(ax)
+    axes[3].set_xlabel("time (s)")
+    title = "vision-only flight: estimate against ground truth (paper Fig. 13)"
+    if "ate_rmse_m" in nav:
+        title += f"\nRMS ATE {nav['ate_rmse_m']:.3f} m, final drift {nav['final_drift_m']:.3f} m"
+    fig.suptitle(title, fontsize=10)
+    p = folder / "estimate_axes.png"
+    fig.savefig(p)
+    out.append(p)
+    # Fig. 14
+    fig = Figure(figsize=(10.0, 4.5), dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    sc = np.array(node.scale_rows, dtype=float).reshape(-1, 3)
+    lam = scale_truth(node, truth)
+    if len(sc):
+        ax.fill_between(sc[:, 0], sc[:, 1] - 3 * sc[:, 2], sc[:, 1] + 3 * sc[:, 2], color="tab:blue", alpha=0.2,
+                        lw=0, label="3 sigma")
+        ax.plot(sc[:, 0], sc[:, 1], color="tab:blue", lw=1.2, label="EKF scale estimate")
+        if len(lam):
+            ax.plot(lam[:, 0], lam[:, 1], "o-", color="black", ms=3, lw=0.8, label="VO scale (truth, 10 s windows)")
+        lo, hi = np.percentile(sc[:, 1], [1, 99])
+        pad = max(0.05, 0.3 * (hi - lo))
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.legend(fontsize=8, frameon=False)
+    else:
+        _no_data(ax)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("scale (VO units per m)")
+    ax.grid(True, alpha=0.3)
+    title = "visual scale (paper Fig. 14)"
+    if "scale_error_final_pct" in nav:
+        title += f": final error {nav['scale_error_final_pct']:+.2f} %"
+    ax.set_title(title, fontsize=10)
+    p = folder / "scale.png"
+    fig.savefig(p)
+    out.append(p)
+    # Fig. 15
+    fig = Figure(figsize=(8.0, 8.0), dpi=DPI)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    if len(est) and len(truth):
+        win = (truth[:, 0] >= est[0, 0]) & (truth[:, 0] <= est[-1, 0])
+        ax.plot(truth[win, 2], truth[win, 1], color="black", lw=1.0, label="ground truth")
+        ax.plot(est[:, 2], est[:, 1], "--", color="tab:blue", lw=1.0, label="vision estimate")
+        ax.plot(truth[win, 2][:1], truth[win, 1][:1], "o", color="tab:green", label="start")
+        ax.plot(truth[win, 2][-1:], truth[win, 1][-1:], "s", color="tab:red", label="end")
+        ax.legend(fontsize=8, frameon=False)
+        ax.set_aspect("equal", adjustable="datalim")
+    else:
+        _no_data(ax)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.grid(True, alpha=0.3)
+    title = "top view (paper Fig. 15)"
+    if "path_length_m" in nav:
+        title += f": {nav['path_length_m']:.0f} m, final drift {nav['final_drift_m']:.2f} m"
+    ax.set_title(title, fontsize=10)
+    p = folder / "top_view.png"
+    fig.savefig(p)
+    out.append(p)
+    return out

@@ -57,6 +57,8 @@ class VoConfig:
     fast_threshold: int = 12
     init_parallax_px: float = 18.0    # median rotation-compensated flow before two-view initialisation
     init_min_points: int = 60
+    init_max_failures: int = 5        # frames with the parallax but not the geometry: then a new reference
+    init_with_gyro: bool = True       # two-view start with the gyro's rotation (else the five-point essential matrix)
     min_inliers: int = 15             # fewer: lost
     min_inlier_ratio: float = 0.4
     pnp_threshold_px: float = 2.0
@@ -194,6 +196,11 @@ class VisualOdometry:
         self._depth = 1.0                        # median scene depth (world units)
         self.ba_stats = None
 
+    @property
+    def scene_depth(self) -> float:
+        """Median depth of the last keyframe's map points (VO units)."""
+        return self._depth
+
     # ------------------------------------------------------------------ tracks
     def _reset_tracks(self):
         self.trk_px = np.zeros((0, 2), np.float32)
@@ -230,7 +237,8 @@ class VisualOdometry:
         cfg = self.cfg
         if self._ref is None or len(self.trk_px) < cfg.init_min_points:
             px = self.detector.detect(image, max_new=cfg.max_features)
-            self._ref = {"t": t_ns, "px": px.copy(), "x": self.cam.undistort(px), "R_c0": np.eye(3), "img": image}
+            self._ref = {"t": t_ns, "px": px.copy(), "x": self.cam.undistort(px), "R_c0": np.eye(3), "img": image,
+                         "gyro": True}
             self.trk_px = px
             self.trk_pid = np.full(len(px), -1, np.int64)
             self.trk_kf = np.full(len(px), -1, np.int64)
@@ -239,6 +247,7 @@ class VisualOdometry:
         ref = self._ref
         R_acc = ref["R_c0"] if R_c1c0 is None else R_c1c0 @ ref["R_c0"]      # R_c_ref
         ref["R_c0"] = R_acc
+        ref["gyro"] &= R_c1c0 is not None
         guess = self._rotate_pixels(self.trk_px, R_c1c0) if R_c1c0 is not None else None
         p1, ok = track(self._prev_pyr, pyr, self.trk_px, guess)
         ok &= self.cam.inside(p1)
@@ -256,18 +265,29 @@ class VisualOdometry:
         parallax = np.median(np.linalg.norm(x_cur - x_rot, axis=1)) * self.cam.f
         if parallax < cfg.init_parallax_px:
             return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
-        E, mask = cv2.findEssentialMat(x_ref, x_cur, np.eye(3), cv2.RANSAC, 0.999, 1.5 / self.cam.f)
-        if E is None or E.shape != (3, 3):
-            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
-        inl, R, t, mask2 = cv2.recoverPose(E, x_ref, x_cur, np.eye(3), mask=mask.copy())
-        good = mask2.reshape(-1) > 0
-        if inl < cfg.init_min_points:
-            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+        if ref["gyro"] and cfg.init_with_gyro:
+            # the rotation between the views is the gyro's: only the translation's direction is left,
+            # which a plane seen along the optical axis (a nadir camera climbing) determines well,
+            # where the five-point essential matrix confuses tilt with sideways motion
+            sol = self._translation_known_rotation(x_ref, x_cur, R_acc)
+            if sol is None:
+                return self._init_failed(t_ns, n)
+            R, t, good = R_acc, sol[0], sol[1]
+            if good.sum() < cfg.init_min_points:
+                return self._init_failed(t_ns, n)
+        else:
+            E, mask = cv2.findEssentialMat(x_ref, x_cur, np.eye(3), cv2.RANSAC, 0.999, 1.5 / self.cam.f)
+            if E is None or E.shape != (3, 3):
+                return self._init_failed(t_ns, n)
+            inl, R, t, mask2 = cv2.recoverPose(E, x_ref, x_cur, np.eye(3), mask=mask.copy())
+            good = mask2.reshape(-1) > 0
+            if inl < cfg.init_min_points:
+                return self._init_failed(t_ns, n)
         R_cw, t_cw = R, t.reshape(3)          # the reference is the world: T_c_ref
         X = self._triangulate(np.eye(3), np.zeros(3), R_cw, t_cw, x_ref, x_cur)
         okX = good & self._check_points(X, np.eye(3), np.zeros(3), R_cw, t_cw, x_ref, x_cur)
         if okX.sum() < cfg.init_min_points:
-            return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
+            return self._init_failed(t_ns, n)
         # the map: keyframe 0 (reference) and 1 (now), the translation between them of unit length
         kf0 = self._new_keyframe(ref["t"], np.eye(3), np.zeros(3), ref["px"], ref["img"])
         idx = np.flatnonzero(okX)
@@ -297,6 +317,60 @@ class VisualOdometry:
         self._ref = None
         log.info("VO initialised at t = %.3f s: %d points, parallax %.1f px", t_ns * 1e-9, len(idx), parallax)
         return self._result(t_ns, VoState.TRACKING, n, len(idx), len(idx) / n, rms, kf1, cov)
+
+    def _translation_known_rotation(self, x0, x1, R, iterations: int = 200):
+        """Unit translation t of x1 ~ R x0 + t from normalised matches with R known: every match
+        gives one linear constraint t . (x1 x R x0) = 0; two-point RANSAC on the Sampson error,
+        least squares on the inliers, the sign from cheirality. Returns (t, inlier mask) or None."""
+        n = len(x0)
+        h0 = np.column_stack([x0, np.ones(n)]) @ R.T             # R x0
+        h1 = np.column_stack([x1, np.ones(n)])
+        A = np.cross(h1, h0)                                      # t . A_i = 0
+        thr = 1.5 / self.cam.f
+        rng = np.random.default_rng(n)
+
+        def sampson(t):
+            # x1^T E x0 with E = [t]x R: E x0 = t x (R x0), E^T x1 = -R^T (t x x1)
+            Ex0 = np.cross(t, h0)
+            Etx1 = -np.cross(t, h1) @ R                           # rows: (R^T v)^T = v^T R
+            num = np.abs(np.sum(A * t, axis=1))
+            den = np.sqrt(Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2) + 1e-15
+            return num / den
+
+        best, best_in = None, None
+        for _ in range(iterations):
+            i, j = rng.choice(n, 2, replace=False)
+            t = np.cross(A[i], A[j])
+            norm = np.linalg.norm(t)
+            if norm < 1e-12:
+                continue
+            inl = sampson(t / norm) < thr
+            if best_in is None or inl.sum() > best_in.sum():
+                best, best_in = t / norm, inl
+        if best is None or best_in.sum() < 8:
+            return None
+        _, _, Vt = np.linalg.svd(A[best_in])
+        t = Vt[-1]
+        inl = sampson(t) < thr
+        # sign: points in front of both cameras
+        votes = 0
+        for sign in (1.0, -1.0):
+            X = self._triangulate(np.eye(3), np.zeros(3), R, sign * t, x0[inl], x1[inl])
+            front = int(np.sum(((X[:, 2]) > 0) & ((X @ R.T + sign * t)[:, 2] > 0)))
+            if sign > 0:
+                votes = front
+            elif front > votes:
+                t = -t
+        return t, inl
+
+    def _init_failed(self, t_ns, n) -> VoResult:
+        """Enough parallax, but the two-view geometry did not hold (too few inliers or good points):
+        after `init_max_failures` such frames the reference is given up, and the next frame, which
+        may see more corners (a pad too plain to track from close up, seen from higher), starts anew."""
+        self._ref["failures"] = self._ref.get("failures", 0) + 1
+        if self._ref["failures"] >= self.cfg.init_max_failures:
+            self._ref = None
+        return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
 
     # ------------------------------------------------------------------ geometry helpers
     def _rotate_pixels(self, px: np.ndarray, R_c1c0: np.ndarray) -> np.ndarray:

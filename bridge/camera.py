@@ -34,17 +34,32 @@ bound every ray first tries the patch it is over (most rays hit there), then the
 three, the others run the pyramid descent. The bounds are conservative, so the result is
 the same as marching every ray from the camera, only faster.
 
-Lanes. The 64 rays of an 8 x 8 tile are lanes that go through each stage together, and
-the common path is split into loops of one kind each: loops without loads (the patch under
-the start point and where the ray leaves it; the root of the patch's quadratic, without
-branches; the texel weights), which the compiler turns into SIMD code, and loops that only
-load (the corner heights, the texels), in which the loads of independent rays overlap
-instead of each waiting at the end of one ray's chain (this CPU has no fast gather). The
-texels of the first patches are prefetched before the solve, so they are in cache when
-the hits are shaded. The ray table is laid out per tile in these lanes once per camera;
-the pyramid keeps a block's maximum, minimum and neighbourhood maximum in one 16-byte
-record, so a block costs one cache line. Only the rays that miss their first patch take
-the scalar paths (next patches, pyramid descent).
+Lanes. The 64 rays of an 8 x 8 tile are lanes (row by row, so a row of results is one
+store) that go through each stage together, and the common path is split into loops of one
+kind each: loops without loads (the patch under the start point and where the ray leaves
+it; the root of the patch's quadratic, without branches; the texel weights), which the
+compiler turns into SIMD code, and loops that only load (the corner heights, the texels),
+in which the loads of independent rays overlap instead of each waiting at the end of one
+ray's chain (this CPU has no fast gather). The texels of the first patches are prefetched
+before the solve, so they are in cache when the hits are shaded. The ray table is laid out
+per tile in these lanes once per camera; the pyramid keeps a block's maximum, minimum and
+neighbourhood maximum in one 16-byte record, so a block costs one cache line. Only the
+rays that miss their first patch take the scalar paths (next patches, pyramid descent):
+at 15 m about a third of cam0's rays, mostly those that meet tall walls, whose tile
+bound stops where the wall's top enters the block neighbourhood; they are most of the
+cost there.
+
+No level of detail: every ray meets the grid's own surface, however far it goes. A
+coarser level (a grid of 2^l-cell blocks, mean or subsampled heights) is a surface each of
+whose points has a point of the fine surface at the same height only within the block's
+diagonal, 2^l sqrt(2) cells: for level 1 at 2 cm that is 5.7 cm, 1.7 px at 15 m under
+cam0's nadir pixel (3.3 cm, 1.6 cells), more for nearer surfaces, so no level could be used
+there under a sub-pixel bound on where a hit may move.
+
+Sensor: exposure scale, black level, saturation and rounding to 8 bits; read and shot
+noise draw one standard normal per pixel, row by row, from the camera's seeded Generator
+inside the numba kernel (numpy's ziggurat and stream, so the same numbers as
+rng.standard_normal(shape)), without an intermediate array.
 
 Depth is the hit's distance along the camera z axis (what a depth camera reports), +inf
 where the ray leaves the world (off the grid, or into the sky); such pixels read
@@ -602,7 +617,6 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
     ntx = c1.shape[1]
     per = T1 // T2
     per3 = T2 // T3
-    q3 = T3 * T3
     W = Q + 1
     Hf = H.ravel()
     texf = tex.ravel()
@@ -649,9 +663,11 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                         if refine and qy < c3.shape[0] and qx < c3.shape[1]:
                             s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
                                                      Q, PY, off, ncols, gmax)
-                        for k in range(q * q3, (q + 1) * q3):
-                            S[k] = s3 / DD[k] if disc else s3
-                            LL[k] = l3
+                        for ly in range(T3):
+                            k0 = ((q // per3) * T3 + ly) * T2 + (q % per3) * T3
+                            for k in range(k0, k0 + T3):
+                                S[k] = s3 / DD[k] if disc else s3
+                                LL[k] = l3
                     # the patch under the start point (most rays hit there)
                     _lane_patches(X0, Y0, DX, DY, S, n_lane, P, Q, W, IDX, U, V, SE, OK)
                     _lane_prefetch(texf, W, IDX, n_lane)
@@ -670,37 +686,36 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                     _lane_texture(X0, Y0, DX, DY, RL[2], S, n_lane, P, Q, W, IDX, U, V, DEP)
                     _lane_texels(texf, W, IDX, n_lane, C00, C10, C01, C11)
                     _lane_shade(n_lane, U, V, DEP, C00, C10, C01, C11, background, SE)   # SE is free now
-                    for q in range(per3 * per3):
-                        v0 = sty * T2 + (q // per3) * T3
-                        u0 = stx * T2 + (q % per3) * T3
-                        for ly in range(T3):
-                            v = v0 + ly
-                            if v >= h:
-                                break
-                            k0 = q * q3 + ly * T3
-                            for lx in range(min(T3, w - u0)):
+                    u0 = stx * T2
+                    nu = min(T2, w - u0)
+                    for ly in range(min(T2, h - sty * T2)):
+                        v = sty * T2 + ly
+                        k0 = ly * T2
+                        if nu == T2:
+                            for lx in range(T2):      # whole rows: one vector store each
+                                out_img[v, u0 + lx] = SE[k0 + lx]
+                                out_depth[v, u0 + lx] = DEP[k0 + lx]
+                        else:
+                            for lx in range(nu):
                                 out_img[v, u0 + lx] = SE[k0 + lx]
                                 out_depth[v, u0 + lx] = DEP[k0 + lx]
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
-def _lane_rays(rays, T2, T3):
+def _lane_rays(rays, T2):
     """The ray table in sub-tile lanes: (sub-tile row, column, xyz, lane) float64, lanes
-    quad by quad, each quad row by row; pixels past the image edge repeat the edge ray."""
+    row by row (so a row of results is one store); pixels past the image edge repeat the
+    edge ray."""
     h = rays.shape[0]
     w = rays.shape[1]
     nsy = (h + T2 - 1) // T2
     nsx = (w + T2 - 1) // T2
-    per3 = T2 // T3
-    q3 = T3 * T3
     out = np.empty((nsy, nsx, 3, T2 * T2))
     for sty in prange(nsy):
         for stx in range(nsx):
             for k in range(T2 * T2):
-                q = k // q3
-                r = k % q3
-                v = min(sty * T2 + (q // per3) * T3 + r // T3, h - 1)
-                u = min(stx * T2 + (q % per3) * T3 + r % T3, w - 1)
+                v = min(sty * T2 + k // T2, h - 1)
+                u = min(stx * T2 + k % T2, w - 1)
                 for c in range(3):
                     out[sty, stx, c, k] = rays[v, u, c]
     return out
@@ -751,14 +766,25 @@ def _cones(rays, T):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
-def _expose(radiance, normal, scale, black, read_var, shot_k, sat, out):
+def _expose(radiance, scale, black, sat, out):
+    """Noise-free exposure: gain, black level, saturation, rounding to 8 bits."""
     h, w = radiance.shape
     for v in prange(h):
         for u in range(w):
+            x = min(max(black + radiance[v, u] * scale, 0.0), sat)
+            out[v, u] = np.uint8(min(int(x + 0.5), 255))
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _expose_noisy(rng, radiance, scale, black, read_var, shot_k, sat, out):
+    """Exposure with read and shot noise: one standard normal per pixel, row by row, drawn
+    from the camera's Generator in numba (numpy's ziggurat and stream: the same numbers as
+    rng.standard_normal(), at about half the cost of drawing an array of them first)."""
+    h, w = radiance.shape
+    for v in range(h):
+        for u in range(w):
             sig = radiance[v, u] * scale
-            x = black + sig
-            if normal.shape[0] > 0:
-                x += normal[v, u] * math.sqrt(read_var + shot_k * max(sig, 0.0))
+            x = black + sig + rng.standard_normal() * math.sqrt(read_var + shot_k * max(sig, 0.0))
             x = min(max(x, 0.0), sat)
             out[v, u] = np.uint8(min(int(x + 0.5), 255))
 
@@ -819,7 +845,7 @@ class HeightFieldRenderer:
             return hit[1:]
         r = np.ascontiguousarray(rays, dtype=np.float32)
         cones = (_cones(r, self.tile), _cones(r, self.subtile), _cones(r, self.quad),
-                 _lane_rays(r, self.subtile, self.quad))
+                 _lane_rays(r, self.subtile))
         if len(self._cone_cache) > 16:
             self._cone_cache.clear()
         self._cone_cache[key] = (rays,) + cones
@@ -902,7 +928,6 @@ class CameraModel:
         self.noise = noise
         self.with_depth = with_depth
         self.blur_samples = blur_samples if spec.motion_blur else 1
-        self._empty = np.zeros((0, 0), np.float32)
 
     @property
     def period_s(self) -> float:
@@ -917,13 +942,14 @@ class CameraModel:
         """Scene radiance (texture DN at the reference exposure) -> 8-bit image."""
         e = self.spec.exposure
         scale = e.gain * e.exposure_s / e.reference_exposure_s
-        normal = self._empty
-        if self.noise and (self.spec.noise_sigma > 0 or np.isfinite(e.electrons_per_dn)):
-            normal = self.rng.standard_normal(radiance.shape, dtype=np.float32)
-        shot_k = e.gain / e.electrons_per_dn if np.isfinite(e.electrons_per_dn) else 0.0
+        sat = min(e.saturation_dn, 255.0)
         out = np.empty(radiance.shape, np.uint8)
-        _expose(radiance, normal, scale, e.black_level_dn, self.spec.noise_sigma ** 2, shot_k,
-                min(e.saturation_dn, 255.0), out)
+        if self.noise and (self.spec.noise_sigma > 0 or np.isfinite(e.electrons_per_dn)):
+            shot_k = e.gain / e.electrons_per_dn if np.isfinite(e.electrons_per_dn) else 0.0
+            _expose_noisy(self.rng, radiance, scale, e.black_level_dn, self.spec.noise_sigma ** 2, shot_k,
+                          sat, out)
+        else:
+            _expose(radiance, scale, e.black_level_dn, sat, out)
         return out
 
     def capture(self, t_sim_s: float, state_at: Callable) -> Frame:

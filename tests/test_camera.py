@@ -426,6 +426,26 @@ def test_exposure_saturates_and_noise_is_seeded():
     assert (clean == 150).all()
 
 
+def test_noise_is_the_generators_standard_normal_stream():
+    """The noisy exposure draws one standard normal per pixel, row by row, from the camera's
+    Generator (in numba): the image equals the model evaluated with
+    rng.standard_normal(shape), and the Generator ends where that call leaves it."""
+    r = HeightFieldRenderer(flat_world())
+    spec = dataclasses.replace(CAM0, noise_sigma=3.0, exposure=Exposure(gain=1.5, black_level_dn=4.0))
+    model = CameraModel(spec, r, rng=np.random.default_rng(21))
+    radiance = np.random.default_rng(2).uniform(0.0, 200.0, (480, 752)).astype(np.float32)
+    img = model.expose(radiance)
+    ref_rng = np.random.default_rng(21)
+    e = spec.exposure
+    sig = radiance.astype(np.float64) * e.gain
+    x = e.black_level_dn + sig + ref_rng.standard_normal(radiance.shape) * np.sqrt(
+        spec.noise_sigma ** 2 + sig * e.gain / e.electrons_per_dn)
+    ref = np.floor(np.clip(x, 0.0, 255.0) + 0.5).astype(np.uint8)
+    diff = np.abs(img.astype(int) - ref)
+    assert diff.max() <= 1 and (diff > 0).mean() < 1e-4      # float32 radiance vs float64: rounding ties only
+    assert model.rng.bit_generator.state == ref_rng.bit_generator.state
+
+
 def test_frame_time_and_pose():
     r = HeightFieldRenderer(flat_world())
     spec = dataclasses.replace(CAM0, time_offset_s=0.004, exposure=Exposure(exposure_s=0.003))

@@ -317,16 +317,10 @@ def plot_vision_navigation(folder: Path, node, truth: np.ndarray, results: Mappi
         ax.legend(fontsize=8, frameon=False)
     else:
         _no_data(ax)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("scale (VO units per m)")
-    ax.grid(True, alpha=0.3)
     title = "visual scale (paper Fig. 14)"
     if "scale_error_final_pct" in nav:
         title += f": final error {nav['scale_error_final_pct']:+.2f} %"
-    ax.set_title(title, fontsize=10)
-    p = folder / "scale.png"
-    fig.savefig(p)
-    out.append(p)
+    out.append(_save(fig, ax, "time (s)", "scale (VO units per m)", title, folder / "scale.png"))
     # Fig. 15
     fig = Figure(figsize=(8.0, 8.0), dpi=DPI)
     FigureCanvasAgg(fig)
@@ -341,14 +335,18 @@ def plot_vision_navigation(folder: Path, node, truth: np.ndarray, results: Mappi
         ax.set_aspect("equal", adjustable="datalim")
     else:
         _no_data(ax)
-    ax.set_xlabel("east (m)")
-    ax.set_ylabel("north (m)")
-    ax.grid(True, alpha=0.3)
     title = "top view (paper Fig. 15)"
     if "path_length_m" in nav:
         title += f": {nav['path_length_m']:.0f} m, final drift {nav['final_drift_m']:.2f} m"
-    ax.set_title(title, fontsize=10)
-    p = folder / "top_view.png"
-    fig.savefig(p)
-    out.append(p)
+    out.append(_save(fig, ax, "east (m)", "north (m)", title, folder / "top_view.png"))
     return out
+
+
+def _save(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> Path:
+    """Label, grid and title a one-axes figure, and write it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    fig.savefig(path)
+    return path

@@ -1,8 +1,15 @@
-"""Camera rendering cost: ms per frame (mean, median, p95) and frames/s for the downward camera
-(cam0, 752x480) and the forward stereo pair (cam1 + cam2), on one core and on all cores,
-at 3 m and 15 m above the terrain, and whether three vehicles' cam0 at 30 Hz fit in one core.
+"""Camera rendering cost: ms per frame for the downward camera (cam0, 752x480) and the
+forward stereo pair (cam1 + cam2), on one core and on all cores, at 3 m, 6 m (the vision
+demo) and 15 m above the terrain; the cost of a whole cam0 capture (render + exposure +
+noise); and whether three vehicles' cam0 at 30 Hz fit in one core.
 
-    python -m tools.bench.render [--frames 40] [--seed 1]
+    python -m tools.bench.render [--frames 20] [--repeats 3] [--seed 1]
+
+The machine may be shared: every pose is rendered `repeats` times and its minimum is kept
+(other jobs only ever add time). Costs are CPU time, the calling thread's on one thread
+(time.thread_time: what the frame takes from the core, not what a busy neighbour adds to
+the wall clock) and the process's on all cores (the sum over the threads); wall-clock
+times are printed beside them.
 
 The world is synthetic and built here (not bridge/worldgen.py): the default world's size,
 62 m x 52 m at 2 cm/px, ground undulating by 6 cm under a multi-octave texture, 36
@@ -73,22 +80,45 @@ def camera_poses(spec, body_poses):
     return res
 
 
-def time_case(renderer, rays_list, cam_poses_list) -> np.ndarray:
-    """Seconds per frame (one entry per pose; a frame renders every camera in the list)."""
+def _cpu_clock(threads: int):
+    return time.thread_time if threads == 1 else time.process_time
+
+
+def time_min(fn, threads: int, repeats: int) -> tuple[float, float]:
+    """(CPU s, wall s) of fn(), each the minimum over repeats."""
+    clock = _cpu_clock(threads)
+    cpu = wall = np.inf
+    for _ in range(repeats):
+        c0, w0 = clock(), time.perf_counter()
+        fn()
+        w1, c1 = time.perf_counter(), clock()
+        cpu, wall = min(cpu, c1 - c0), min(wall, w1 - w0)
+    return cpu, wall
+
+
+def time_case(renderer, rays_list, cam_poses_list, threads: int, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """(CPU s, wall s) per frame, one entry per pose (a frame renders every camera in the list)."""
     for rays, cam_poses in zip(rays_list, cam_poses_list):
         renderer.render(*cam_poses[0], rays)                 # warm-up (JIT or cache load, pages)
-    ts = []
-    for k in range(len(cam_poses_list[0])):
-        t0 = time.perf_counter()
+
+    def frame(k):
         for rays, cam_poses in zip(rays_list, cam_poses_list):
             renderer.render(*cam_poses[k], rays)
-        ts.append(time.perf_counter() - t0)
-    return np.array(ts)
+    ts = [time_min(lambda k=k: frame(k), threads, repeats) for k in range(len(cam_poses_list[0]))]
+    return np.array([t[0] for t in ts]), np.array([t[1] for t in ts])
+
+
+def time_capture(model: CameraModel, body_poses, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """(CPU s, wall s) per cam0 capture (render + exposure + noise), one thread."""
+    model.capture(0.0, lambda t: body_poses[0])
+    ts = [time_min(lambda b=b: model.capture(0.0, lambda t: b), 1, repeats) for b in body_poses]
+    return np.array([t[0] for t in ts]), np.array([t[1] for t in ts])
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=40, help="poses per case")
+    ap.add_argument("--frames", type=int, default=20, help="poses per case")
+    ap.add_argument("--repeats", type=int, default=3, help="renders per pose (the minimum is kept)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
 
@@ -105,10 +135,12 @@ def main(argv=None) -> int:
     cores = numba.config.NUMBA_NUM_THREADS
     print(f"world {world.shape[1]}x{world.shape[0]} cells ({world.m_per_px * 100:.0f} cm/px), "
           f"built in {t_world:.1f} s; pyramid {renderer.levels} levels in {t_pyr:.2f} s; "
-          f"first render (JIT or cache load) {t_first:.1f} s; {cores} cores")
-    print(f"{'case':<34s} {'threads':>7s} {'mean ms':>8s} {'med ms':>8s} {'p95 ms':>8s} {'frames/s':>9s}")
-    single = {}
-    for altitude in (3.0, 15.0):
+          f"first render (JIT or cache load) {t_first:.1f} s; {cores} cores; "
+          f"per pose the minimum of {args.repeats} renders")
+    print(f"{'case':<34s} {'threads':>7s} {'cpu mean':>9s} {'cpu med':>8s} {'cpu p95':>8s} "
+          f"{'wall mean':>10s} {'frames/s':>9s}   (ms; frames/s from wall)")
+    altitudes = (3.0, 6.0, 15.0)
+    for altitude in altitudes:
         body = poses(world, altitude, args.frames, args.seed)
         cases = [("mono cam0 752x480", [rays["cam0"]], [camera_poses(CAM0, body)]),
                  ("stereo cam1+cam2 (per pair)", [rays["cam1"], rays["cam2"]],
@@ -116,31 +148,37 @@ def main(argv=None) -> int:
         for name, rl, pl in cases:
             for threads in sorted({1, cores}):
                 numba.set_num_threads(threads)
-                ts = time_case(renderer, rl, pl) * 1e3
-                numba.set_num_threads(cores)
+                try:
+                    cpu, wall = time_case(renderer, rl, pl, threads, args.repeats)
+                finally:
+                    numba.set_num_threads(cores)
+                cpu, wall = cpu * 1e3, wall * 1e3
                 label = f"{name}, {altitude:g} m"
-                print(f"{label:<34s} {threads:>7d} {ts.mean():8.1f} {np.median(ts):8.1f} "
-                      f"{np.percentile(ts, 95):8.1f} {1e3 / ts.mean():9.1f}")
-                if threads == 1 and name.startswith("mono"):
-                    single[altitude] = ts.mean()
+                print(f"{label:<34s} {threads:>7d} {cpu.mean():9.1f} {np.median(cpu):8.1f} "
+                      f"{np.percentile(cpu, 95):8.1f} {wall.mean():10.1f} {1e3 / wall.mean():9.1f}")
 
-    # sensor effects on top of the render (exposure, noise), one core
+    # the whole capture: render + exposure + noise, one core
     numba.set_num_threads(1)
-    model = CameraModel(CAM0, renderer, rng=np.random.default_rng(args.seed))
-    body = poses(world, 3.0, 10, args.seed)
-    model.capture(0.0, lambda t: body[0])
-    t0 = time.perf_counter()
-    for k, b in enumerate(body):
-        model.capture(k / 30.0, lambda t, b=b: b)
-    t_capture = (time.perf_counter() - t0) / len(body) * 1e3
-    numba.set_num_threads(cores)
-    print(f"cam0 capture (render + exposure + noise), 3 m, 1 thread: {t_capture:.1f} ms per frame")
+    capture = {}
+    try:
+        for altitude in altitudes:
+            model = CameraModel(CAM0, renderer, rng=np.random.default_rng(args.seed))
+            cpu, wall = time_capture(model, poses(world, altitude, args.frames, args.seed), args.repeats)
+            capture[altitude] = cpu.mean() * 1e3
+            radiance = np.full(model.rays.shape[:2], 100.0, np.float32)
+            sensor, _ = time_min(lambda: model.expose(radiance), 1, 5 * args.repeats)
+            print(f"cam0 capture (render + exposure + noise), {altitude:g} m, 1 thread: cpu "
+                  f"{cpu.mean() * 1e3:.1f} ms (median {np.median(cpu) * 1e3:.1f}), wall {wall.mean() * 1e3:.1f} ms; "
+                  f"of which exposure + noise {sensor * 1e3:.1f} ms")
+    finally:
+        numba.set_num_threads(cores)
 
-    print(f"budget: {BUDGET_FPS:.0f} downward frames/s (3 vehicles x 30 Hz) on one core")
-    for altitude, ms in single.items():
+    print(f"budget: {BUDGET_FPS:.0f} downward frames/s (3 vehicles x 30 Hz) on one core: "
+          f"< {1e3 / BUDGET_FPS:.1f} ms per capture")
+    for altitude, ms in capture.items():
         load = BUDGET_FPS * ms / 1e3
-        print(f"  at {altitude:g} m: {ms:.1f} ms/frame -> {load * 100:.0f} % of a core: "
-              f"{'fits' if load < 1.0 else 'does NOT fit'} (needs < {1e3 / BUDGET_FPS:.1f} ms/frame)")
+        print(f"  at {altitude:g} m: {ms:.1f} ms/capture (cpu) -> {load * 100:.0f} % of a core: "
+              f"{'fits' if load < 1.0 else 'does NOT fit'}")
     return 0
 
 

@@ -82,6 +82,8 @@ class Scenario:
     WORLDS = ("firefighter", "firefighter-hazards")
 
     def validate(self) -> "Scenario":
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+            raise ScenarioError(f"seed = {self.seed!r}: must be an integer >= 0")
         if self.vehicles < 1 or self.vehicles > 32:
             raise ScenarioError(f"vehicles = {self.vehicles}: must be 1..32")
         for rate in (self.hil_rate_hz, self.physics_rate_hz):

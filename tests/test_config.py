@@ -43,6 +43,7 @@ command = "arm"
     ("[[plan]]\nt_s = 1\ncommand = 'flip'", "unknown command 'flip'"),
     ("vehicles = 0", "must be 1..32"),
     ("seed = [", "s.toml"),
+    ("seed = -3", "seed = -3: must be an integer >= 0"),
 ])
 def test_bad_files_name_what_is_wrong(tmp_path, text, message):
     with pytest.raises(ScenarioError, match=message.replace("(", r"\(").replace("[", r"\[")) as e:

@@ -50,3 +50,18 @@ def test_frames_go_into_the_rerun_recording(dataset):
     listing = rerun_verify_and_list(dataset / "run.rrd")
     assert "/world/vehicle1/cam0 - data columns: [EncodedImage:blob" in listing, listing[-1500:]
     assert "Pinhole:image_from_camera" in listing
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seed", "-1"], "seed = -1: must be an integer >= 0"),
+    (["--seed", "-1", "--sequence", "hover"], "seed = -1: must be an integer >= 0"),
+    (["--sequence", "loop-the-loop"], "loop-the-loop"),
+])
+def test_sfly_record_bad_input_is_one_line_and_exit_1(tmp_path, args, message):
+    out = tmp_path / "seq"
+    r = subprocess.run(SFLY + ["record", "--out", str(out)] + args, cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("sfly record: error: ") \
+        and message in lines[0], r.stderr
+    assert not (out / "mav0").exists()

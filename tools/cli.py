@@ -244,15 +244,17 @@ def cmd_autopilot(args) -> int:
 
 # --------------------------------------------------------------------------- record
 def cmd_record(args) -> int:
+    import dataclasses
+    from common.config import Scenario
     from tools.record import record
+    from tools.sequences import sequence_path
 
     sc = _load_scenario(args) if args.scenario else None
     out = Path(args.out)
     if (out / "mav0").exists():
-        from common.errors import SflyError
         raise SflyError(f"{out}/mav0 exists: choose another --out or remove it")
-    from tools.sequences import sequence_path
     seed = args.seed if args.seed is not None else 1
+    dataclasses.replace(sc or Scenario(), seed=seed).validate()      # the seed is used before the flight
     path, world = sequence_path(args.sequence, seed)
     s = record(out, seed=seed, duration_s=args.duration, stereo=not args.mono, scenario=sc, path=path, world=world)
     print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, {args.sequence or 'survey'} "

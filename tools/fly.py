@@ -263,6 +263,10 @@ def _vision_plan(traj_name: str, home):
         plan = WaypointPlan(wp)
         ref_s = plan.waypoints.trajectory((0.0, 0.0, -VISION_TAKEOFF_ALT_M), 0.0, plan.accel_max_mps2).duration_s
         return plan, ref_s, path
+    from companion.trajectory import TRAJECTORY_NAMES
+    if traj_name not in TRAJECTORY_NAMES and not Path(traj_name).suffix:
+        raise SflyError(f"unknown trajectory '{traj_name}' (known with --nav vision: "
+                        f"{', '.join((*VISION_PATHS, *TRAJECTORY_NAMES))}, or a .plan, .waypoints or .csv file)")
     plan, ref_s = build_plan(traj_name, home)
     return plan, ref_s, None
 

@@ -146,3 +146,21 @@ def test_sfly_vo_bad_folder_is_one_clear_line(tmp_path, setup, message):
                        text=True, timeout=120)
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_pose_refinement_with_a_rotation_prior_and_the_pairs_within_a_radius():
+    from companion.vo.odometry import _pairs_within, _so3_exp, refine_pose
+    rng = np.random.default_rng(2)
+    Xw = np.column_stack([rng.uniform(-20, 20, 80), rng.uniform(-15, 15, 80), rng.uniform(75, 85, 80)])
+    R_true, t_true = _so3_exp([0.02, -0.01, 0.3]), np.array([0.5, -0.3, 1.0])
+    Xc = Xw @ R_true.T + t_true
+    x = Xc[:, :2] / Xc[:, 2:3] + rng.normal(0, 0.5 / 458.0, (80, 2))
+    R0, t0 = _so3_exp([0.03, 0.02, 0.28]) @ R_true, t_true + 0.5
+    R, t = refine_pose(Xw, x, R0, t0, 1.0 / 458.0, R_true, 1e-4, iterations=8)
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(R @ R_true.T)[0])) < 0.02
+    assert np.linalg.norm(t - t_true) < 0.05
+    a, b = rng.random((200, 2)) * 700, rng.random((1500, 2)) * 700
+    i, j, d = _pairs_within(a, b, 8.0)
+    D = np.linalg.norm(a[:, None] - b[None], axis=2)
+    assert set(zip(i.tolist(), j.tolist())) == set(zip(*map(lambda v: v.tolist(), np.nonzero(D < 8.0))))
+    assert np.allclose(d, D[i, j])

@@ -70,16 +70,27 @@ class VoConfig:
     candidate_max_keyframes: int = 8  # a candidate not triangulated against a keyframe this old is dropped
     kf_max_frames: int = 60
     window: int = 5                   # keyframes in the local bundle adjustment
+    ba_min_fixed_baseline: float = 0.05   # fixed keyframes closer together than this x scene depth: hold the old points
     min_parallax_deg: float = 2.0     # triangulation (candidates wait for it, keeping their first keyframe)
+    triangulation_max_px: float = 6.0  # ... and the point's reprojection error in both views under this
     max_jump_depth_ratio: float = 0.5  # a pose step larger than this x scene depth between frames: lost
     reloc_keyframes: int = 4          # newest keyframes tried when relocalising (plus the 4 nearest the last pose)
     reloc_min_inliers: int = 20
     reloc_min_ratio: float = 0.4      # inliers / descriptor matches
     reloc_every: int = 2              # frames between relocalisation attempts while lost
     reacquire_radius_px: float = 8.0  # map points found again near their projection at a keyframe
+    reacquire_keyframes: int = 30     # ... those seen by the newest this many keyframes (at least 2 x window)
     reacquire_max_hamming: int = 40
     reacquire_ratio: float = 0.8      # best / second-best Hamming distance among the corners near it
     sigma_px: float = 1.0             # measurement noise for BA and the covariance
+    gyro_noise_rps_rthz: float = 1.7e-4   # gyro white noise density (ADIS16448, as EuRoC's imu0 sensor.yaml)
+    gyro_bias_rps: float = 2.0e-3     # gyro bias before an estimate, 1 sigma (airframes/spec.py turn-on bias)
+    gyro_prior: bool = True           # the gyro's rotation as a prior on each pose and between keyframes in the BA
+    gyro_estimate_bias: bool = True   # ... and its bias estimated in the BA
+    gyro_bias_step_rps: float = 3e-4  # the BA's prior on the bias: the last estimate, of this 1 sigma
+    rest_window_s: float = 0.3        # before the map: the gyro's mean over a span at rest is its bias; at rest
+    rest_max_std_rps: float = 0.01    # ... the samples of the last rest_window_s vary less than this (each axis, 1 sigma;
+    rest_max_rate_rps: float = 0.02   # ... 5e-3 on the ground, motors running) and their mean is under this
 
 
 @dataclass
@@ -93,6 +104,10 @@ class Keyframe:
     point_ids: np.ndarray             # (M,) map point of each feature, -1 none (yet)
     desc: np.ndarray                  # (M, 32) ORB, rows valid where has_desc
     has_desc: np.ndarray              # (M,) bool
+    gyro_prev_id: int = -1            # keyframe the gyro links this one to (-1: none)
+    R_gyro_prev: np.ndarray | None = None   # R_c_this_c_prev from the gyro since that keyframe
+    gyro_dt_s: float = 0.0            # ... integrated over this span
+    gyro_bias_c: np.ndarray | None = None   # ... with this bias subtracted (rad/s, camera axes)
 
     @property
     def center(self) -> np.ndarray:
@@ -139,11 +154,78 @@ def _so3_exp(w: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))[0]
 
 
+def _pairs_within(a: np.ndarray, b: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, distance) of the points a[i], b[j] (pixels) closer than r: b bucketed in cells of r."""
+    cb = np.floor(b / r).astype(np.int64)
+    ca = np.floor(a / r).astype(np.int64)
+    w = int(max(cb[:, 0].max(), ca[:, 0].max())) + 3
+    key = (cb[:, 1] + 1) * w + (cb[:, 0] + 1)
+    order = np.argsort(key, kind="stable")
+    key_s = key[order]
+    ii, jj = [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            k = (ca[:, 1] + 1 + dy) * w + (ca[:, 0] + 1 + dx)
+            lo, hi = np.searchsorted(key_s, k, "left"), np.searchsorted(key_s, k, "right")
+            n = hi - lo
+            i = np.repeat(np.arange(len(a)), n)
+            off = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+            ii.append(i)
+            jj.append(order[np.repeat(lo, n) + off])
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    d = np.sqrt(np.sum((a[i] - b[j]) ** 2, axis=1))
+    keep = d < r
+    return i[keep], j[keep], d[keep]
+
+
+def refine_pose(Xw: np.ndarray, x: np.ndarray, R_cw: np.ndarray, t_cw: np.ndarray, sigma: float,
+                R_prior: np.ndarray | None = None, sigma_rot: float | None = None, iterations: int = 4,
+                huber: float = 1.345) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on the reprojection errors (normalised, Huber-weighted at huber x sigma) of
+    points Xw (N, 3) seen at x (N, 2), optionally with a prior R_prior (sigma_rot rad) on the
+    rotation: T_cw perturbed as (exp(w) R, t + v). A planar scene far away leaves rotation and
+    translation nearly interchangeable (bas-relief ambiguity); the gyro's rotation breaks it."""
+    R, t = np.array(R_cw, float), np.array(t_cw, float).reshape(3)
+    Xw = np.asarray(Xw, float)
+    for _ in range(iterations):
+        Xr = Xw @ R.T
+        Xc = Xr + t
+        iz = 1.0 / Xc[:, 2]
+        u, v = Xc[:, 0] * iz, Xc[:, 1] * iz
+        r = np.column_stack([u - x[:, 0], v - x[:, 1]])
+        zero = np.zeros_like(iz)
+        Ju = np.column_stack([iz, zero, -u * iz])             # d u / d Xc
+        Jv = np.column_stack([zero, iz, -v * iz])
+        # d Xc / d w = -[Xr]x, so d u / d w = Xr x (d u / d Xc)
+        J = np.empty((2 * len(Xw), 6))
+        J[0::2, :3], J[0::2, 3:] = np.cross(Xr, Ju), Ju
+        J[1::2, :3], J[1::2, 3:] = np.cross(Xr, Jv), Jv
+        e = np.sqrt(np.sum(r * r, axis=1)) / sigma
+        w = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
+        w2 = np.repeat(w, 2) / sigma ** 2
+        H = (J * w2[:, None]).T @ J
+        g = (J * w2[:, None]).T @ r.reshape(-1)
+        if R_prior is not None:
+            rp = _rodrigues(R @ R_prior.T)
+            H[:3, :3] += np.eye(3) / sigma_rot ** 2
+            g[:3] += rp / sigma_rot ** 2
+        try:
+            d = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        R = _so3_exp(d[:3]) @ R
+        t = t + d[3:]
+        if np.linalg.norm(d) < 1e-9:
+            break
+    return R, t
+
+
 class GyroIntegrator:
     """Rotation of the camera between two times from gyro samples (body rates, rad/s)."""
 
     def __init__(self, R_body_cam: np.ndarray):
         self.R_bc = np.asarray(R_body_cam, float)
+        self.bias_rps = np.zeros(3)              # subtracted from the samples (body axes)
 
     def camera_rotation(self, t0_ns: int, t1_ns: int, t_ns: np.ndarray, gyro: np.ndarray) -> np.ndarray | None:
         """R_c1c0 (a world vector v: v_c1 = R_c1c0 v_c0 for a static camera-frame direction), or None."""
@@ -158,7 +240,7 @@ class GyroIntegrator:
             a, b = max(t_ns[k], t0_ns), min(t_ns[k + 1], t1_ns)
             if b <= a:
                 continue
-            w = 0.5 * (gyro[k] + gyro[k + 1])
+            w = 0.5 * (gyro[k] + gyro[k + 1]) - self.bias_rps
             R = R @ _so3_exp(w * (b - a) * 1e-9)
         R_c0c1 = self.R_bc.T @ R @ self.R_bc
         return R_c0c1.T
@@ -195,6 +277,15 @@ class VisualOdometry:
         self._lost_frames = 0
         self._depth = 1.0                        # median scene depth (world units)
         self.ba_stats = None
+        # the gyro's rotation since an anchor (the last keyframe, or a relocalised frame)
+        self._anchor_kf: int | None = None
+        self._R_anchor_cw = np.eye(3)
+        self._R_gyro_acc = np.eye(3)             # R_c_now_c_anchor
+        self._gyro_acc_s = 0.0
+        self._gyro_ok = False
+        self._bias_known = False                 # the gyro bias has been estimated (at rest, or by the BA)
+        self._rest_buf: list[tuple[int, np.ndarray]] = []   # (frame time, gyro samples since the previous frame)
+        self._rest_span: list[tuple[int, np.ndarray]] = []   # ... those of the current span at rest
 
     @property
     def scene_depth(self) -> float:
@@ -222,6 +313,8 @@ class VisualOdometry:
         pyr = pyramid(image)
         R_c1c0 = None
         if self._prev_t is not None and gyro is not None:
+            if not self.keyframes:
+                self._at_rest(t_ns, imu_t_ns, gyro)
             R_c1c0 = self.gyro.camera_rotation(self._prev_t, t_ns, imu_t_ns, gyro)
         if self.state == VoState.INITIALISING:
             res = self._initialise(t_ns, image, pyr, R_c1c0)
@@ -292,6 +385,9 @@ class VisualOdometry:
         kf0 = self._new_keyframe(ref["t"], np.eye(3), np.zeros(3), ref["px"], ref["img"])
         idx = np.flatnonzero(okX)
         kf1 = self._new_keyframe(t_ns, R_cw, t_cw, self.trk_px[idx], image)
+        if ref["gyro"]:
+            kf1.gyro_prev_id, kf1.R_gyro_prev, kf1.gyro_dt_s = kf0.id, R_acc.copy(), (t_ns - ref["t"]) * 1e-9
+            kf1.gyro_bias_c = self._bias_c()
         pids = np.full(n, -1, np.int64)
         for j, i in enumerate(idx):
             p = MapPoint(self._next_pt, X[i].copy())
@@ -310,7 +406,7 @@ class VisualOdometry:
         self.trk_fi[:] = np.arange(len(self.trk_pid))
         self._R_cw, self._t_cw = R_cw, t_cw
         self._velocity = np.zeros(3)
-        self.ba_stats = local_ba(self.keyframes, self.points, [kf0.id, kf1.id], self.sigma)
+        self.ba_stats = local_ba(self.keyframes, self.points, [kf0.id, kf1.id], self.sigma, **self._ba_gyro())
         rms, cov = self._pose_cov(np.array([self.points[p].X for p in pids[okX]]), x_cur[okX], R_cw, t_cw)
         self._after_keyframe(kf1, image)
         self.state = VoState.TRACKING
@@ -372,6 +468,85 @@ class VisualOdometry:
             self._ref = None
         return VoResult(t_ns, VoState.INITIALISING, None, None, tracked=n)
 
+    def _at_rest(self, t_ns, imu_t_ns, gyro):
+        """Before the map (a vehicle on the ground, whose camera may see nothing to track): while
+        the gyro's samples of the last rest_window_s are still (spread and mean small), the
+        vehicle is at rest, and the mean of the samples of the span at rest is the gyro's bias
+        (but for the last window's, which may hold the start of a motion not yet detected)."""
+        cfg = self.cfg
+        if imu_t_ns is None or len(imu_t_ns) == 0:
+            return
+        i0 = int(np.searchsorted(imu_t_ns, self._prev_t, side="right"))
+        i1 = int(np.searchsorted(imu_t_ns, t_ns, side="right"))
+        self._rest_buf.append((t_ns, np.asarray(gyro[i0:i1], float).reshape(-1, 3)))
+        window_ns = int(cfg.rest_window_s * 1e9)
+        while self._rest_buf[0][0] <= t_ns - window_ns:
+            self._rest_buf.pop(0)
+        g = np.vstack([b for _, b in self._rest_buf])
+        still = (len(g) >= 20 and float(g.std(axis=0).max()) < cfg.rest_max_std_rps
+                 and float(np.abs(g.mean(axis=0)).max()) < cfg.rest_max_rate_rps)
+        if not still:
+            self._rest_span = []
+            return
+        self._rest_span.append(self._rest_buf[-1])
+        old = [b for t, b in self._rest_span if t <= t_ns - window_ns]
+        if sum(len(b) for b in old) >= 20:
+            self.gyro.bias_rps = np.vstack(old).mean(axis=0)
+            self._bias_known = True
+
+    # ------------------------------------------------------------------ gyro prior
+    def _gyro_anchor(self, R_cw: np.ndarray, kf_id: int | None):
+        self._anchor_kf = kf_id
+        self._R_anchor_cw = R_cw.copy()
+        self._R_gyro_acc = np.eye(3)
+        self._gyro_acc_s = 0.0
+        self._gyro_ok = True
+
+    def _gyro_step(self, R_c1c0, dt_s: float):
+        if R_c1c0 is None:
+            self._gyro_ok = False
+        elif self._gyro_ok:
+            self._R_gyro_acc = R_c1c0 @ self._R_gyro_acc
+            self._gyro_acc_s += dt_s
+
+    def _gyro_sigma(self, dt_s: float) -> float:
+        """1-sigma error (rad) of the gyro's rotation integrated over dt_s: white noise, and the
+        bias when it is not estimated."""
+        cfg = self.cfg
+        bias = 0.0 if cfg.gyro_estimate_bias else cfg.gyro_bias_rps
+        return math.sqrt(cfg.gyro_noise_rps_rthz ** 2 * dt_s + (bias * dt_s) ** 2 + 1e-8)
+
+    def _prior_sigma(self, dt_s: float) -> float:
+        """... of the rotation prior on a pose: the bias as far as it is known."""
+        cfg = self.cfg
+        bias = cfg.gyro_bias_step_rps if (cfg.gyro_estimate_bias and self._bias_known) else cfg.gyro_bias_rps
+        return math.sqrt(cfg.gyro_noise_rps_rthz ** 2 * dt_s + (bias * dt_s) ** 2 + 1e-8)
+
+    def _bias_c(self) -> np.ndarray:
+        return self.gyro.R_bc.T @ self.gyro.bias_rps
+
+    def _ba_gyro(self) -> dict:
+        """The BA's gyro arguments: the links' noise, and the bias to estimate (camera axes)."""
+        cfg = self.cfg
+        if not cfg.gyro_prior:
+            return {}
+        if not cfg.gyro_estimate_bias:
+            return {"gyro_sigma": self._gyro_sigma}
+        return {"gyro_sigma": self._gyro_sigma, "gyro_bias": self._bias_c(),
+                "gyro_bias_sigma": cfg.gyro_bias_step_rps if self._bias_known else cfg.gyro_bias_rps}
+
+    def _new_bias(self, st):
+        if st is not None and st.gyro_bias is not None:
+            self.gyro.bias_rps = self.gyro.R_bc @ st.gyro_bias
+            self._bias_known = True
+
+    def _gyro_prior(self) -> np.ndarray | None:
+        """R_cw now from the anchor's (a keyframe's: as the BA left it) and the gyro since."""
+        if not (self.cfg.gyro_prior and self._gyro_ok):
+            return None
+        kf = self.keyframes.get(self._anchor_kf) if self._anchor_kf is not None else None
+        return self._R_gyro_acc @ (kf.R_cw if kf is not None else self._R_anchor_cw)
+
     # ------------------------------------------------------------------ geometry helpers
     def _rotate_pixels(self, px: np.ndarray, R_c1c0: np.ndarray) -> np.ndarray:
         x = self.cam.undistort(px)
@@ -399,7 +574,7 @@ class VisualOdometry:
             c0, c1 = -R0.T @ t0, -R1.T @ t1
             d0, d1 = X - c0, X - c1
             cosang = np.sum(d0 * d1, axis=1) / (np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1))
-        lim = 3.0 * self.sigma * 2.0
+        lim = self.cfg.triangulation_max_px * self.sigma / self.cfg.sigma_px
         ok &= (e0 < lim) & (e1 < lim) & (cosang < math.cos(math.radians(self.cfg.min_parallax_deg)))
         return ok
 
@@ -451,6 +626,7 @@ class VisualOdometry:
                 self.trk_fi = np.concatenate([self.trk_fi, base + np.arange(len(new), dtype=np.int64)])
         self._reacquire(kf, image)
         self._last_kf = kf
+        self._gyro_anchor(kf.R_cw, kf.id)
         self._since_kf = 0
         self._kf_tracked = int((self.trk_pid >= 0).sum())
         depths = [(kf.R_cw @ self.points[p].X + kf.t_cw)[2] for p in kf.point_ids if p >= 0 and p in self.points]
@@ -463,10 +639,10 @@ class VisualOdometry:
         their projection; each match becomes a tracked map point and an observation. Returns
         the number found."""
         cfg = self.cfg
-        recent = set(sorted(self.keyframes)[-2 * cfg.window:])
-        tracked = set(self.trk_pid[self.trk_pid >= 0].tolist())
-        cand = [p for p in self.points.values()
-                if p.desc is not None and p.id not in tracked and not recent.isdisjoint(p.obs)]
+        recent = sorted(self.keyframes)[-max(cfg.reacquire_keyframes, 2 * cfg.window):]
+        seen = np.unique(np.concatenate([self.keyframes[k].point_ids for k in recent]))
+        seen = seen[(seen >= 0) & ~np.isin(seen, self.trk_pid)]
+        cand = [p for p in (self.points.get(i) for i in seen.tolist()) if p is not None and p.desc is not None]
         if not cand:
             return 0
         Xc = np.array([p.X for p in cand]) @ kf.R_cw.T + kf.t_cw
@@ -481,9 +657,7 @@ class VisualOdometry:
         corners = self.detector.detect_all(image)
         if len(corners) == 0:
             return 0
-        r2 = cfg.reacquire_radius_px ** 2
-        d2 = np.sum((uv[:, None, :] - corners[None, :, :]) ** 2, axis=2)
-        pi, pj = np.nonzero(d2 < r2)
+        pi, pj, dij = _pairs_within(uv, corners, cfg.reacquire_radius_px)
         if len(pi) == 0:
             return 0
         need = np.unique(pj)
@@ -491,21 +665,22 @@ class VisualOdometry:
         row = np.full(len(corners), -1, np.int64)
         row[need[got]] = np.arange(len(got))
         keep = row[pj] >= 0
-        pi, pj = pi[keep], pj[keep]
+        pi, pj, dij = pi[keep], pj[keep], dij[keep]
         if len(pi) == 0:
             return 0
         pdesc = np.array([cand[i].desc for i in idx[pi]])
         ham = _POPCOUNT[np.bitwise_xor(pdesc, desc[row[pj]])].sum(axis=1)
         # distinctive: the best corner near a point clearly better than the second best
-        best = np.full(len(idx), 1 << 30)
+        by = np.lexsort((ham, pi))                       # by point, best first
+        head = np.ones(len(by), bool)
+        head[1:] = pi[by][1:] != pi[by][:-1]
+        start = np.flatnonzero(head)
         second = np.full(len(idx), 1 << 30)
-        for i, hm in zip(pi, ham):
-            if hm < best[i]:
-                best[i], second[i] = hm, best[i]
-            elif hm < second[i]:
-                second[i] = hm
+        two = start + 1 < len(by)
+        two[two] &= ~head[start[two] + 1]
+        second[pi[by][start[two]]] = ham[by][start[two] + 1]
         distinct = ham <= cfg.reacquire_ratio * second[pi]
-        order = np.lexsort((d2[pi, pj], ham))
+        order = np.lexsort((dij, ham))
         order = order[distinct[order]]
         used_p, used_j = set(), set()
         found = []
@@ -541,6 +716,9 @@ class VisualOdometry:
         cfg = self.cfg
         n = len(self.trk_px)
         kf = self._new_keyframe(t_ns, self._R_cw, self._t_cw, self.trk_px, image)
+        if self._gyro_ok and self._anchor_kf in self.keyframes:
+            kf.gyro_prev_id, kf.R_gyro_prev, kf.gyro_dt_s = self._anchor_kf, self._R_gyro_acc.copy(), self._gyro_acc_s
+            kf.gyro_bias_c = self._bias_c()
         x_cur = kf.x
         kf.point_ids[:] = self.trk_pid
         for i in np.flatnonzero(self.trk_pid >= 0):
@@ -587,7 +765,9 @@ class VisualOdometry:
         if np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)) > 0.05 * self._depth:
             # (a window without baseline, e.g. turning on the spot, says nothing of structure or scale)
             self.ba_stats = local_ba(self.keyframes, self.points, window, self.sigma,
-                                     outlier_norm=4.0 * self.sigma)
+                                     outlier_norm=4.0 * self.sigma,
+                                     min_fixed_baseline=cfg.ba_min_fixed_baseline * self._depth, **self._ba_gyro())
+            self._new_bias(self.ba_stats)
         self._prune_points()
         self._R_cw, self._t_cw = kf.R_cw.copy(), kf.t_cw.copy()
         self._after_keyframe(kf, image)
@@ -609,7 +789,12 @@ class VisualOdometry:
 
     def _track(self, t_ns, image, pyr, R_c1c0) -> VoResult:
         cfg = self.cfg
+        self._gyro_step(R_c1c0, (t_ns - self._prev_t) * 1e-9)
+        R_prior = self._gyro_prior()
         R_pred, t_pred = self._predict(R_c1c0)
+        if R_prior is not None:
+            C = -R_pred.T @ t_pred
+            R_pred, t_pred = R_prior, -R_prior @ C
         guess = self.trk_px.copy()
         mp = self.trk_pid >= 0
         if mp.any():
@@ -633,7 +818,7 @@ class VisualOdometry:
         idx = np.flatnonzero(mp)
         Xw = np.array([self.points[p].X for p in self.trk_pid[idx]])
         x = self.cam.undistort(self.trk_px[idx])
-        pose = self._pnp(Xw, x, R_pred, t_pred)
+        pose = self._pnp(Xw, x, R_pred, t_pred, R_prior)
         if pose is None:
             return self._lose(t_ns, tracked, "PnP failed")
         R_cw, t_cw, inliers, rms, cov = pose
@@ -662,7 +847,7 @@ class VisualOdometry:
             kf = self._make_keyframe(t_ns, image)
         return self._result(t_ns, state, tracked, n_in, ratio, rms, kf, cov)
 
-    def _pnp(self, Xw, x, R0, t0):
+    def _pnp(self, Xw, x, R0, t0, R_prior=None):
         cfg = self.cfg
         if len(Xw) < 6:
             return None
@@ -675,11 +860,15 @@ class VisualOdometry:
         if not ok or inl is None or len(inl) < 6:
             return None
         inl = inl.reshape(-1)
-        rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].astype(np.float64), x[inl].astype(np.float64), np.eye(3), None,
-                                          rvec, tvec)
-        R = cv2.Rodrigues(rvec)[0]
-        rms, cov = self._pose_cov(Xw[inl], x[inl], R, tvec.reshape(3))
-        return R, tvec.reshape(3), inl, rms, cov
+        if R_prior is not None:
+            R, t = refine_pose(Xw[inl], x[inl], cv2.Rodrigues(rvec)[0], tvec.reshape(3), self.sigma, R_prior,
+                               self._prior_sigma(self._gyro_acc_s))
+        else:
+            rvec, tvec = cv2.solvePnPRefineLM(Xw[inl].astype(np.float64), x[inl].astype(np.float64), np.eye(3), None,
+                                              rvec, tvec)
+            R, t = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        rms, cov = self._pose_cov(Xw[inl], x[inl], R, t)
+        return R, t, inl, rms, cov
 
     def _pose_cov(self, Xw, x, R_cw, t_cw):
         """(RMS reprojection error in px, 6x6 covariance of (rvec, tvec) of T_cw: sigma^2 (J^T J)^-1)."""
@@ -698,6 +887,7 @@ class VisualOdometry:
     def _lose(self, t_ns, tracked, why: str) -> VoResult:
         self.losses += 1
         self.state = VoState.LOST
+        self._gyro_ok = False
         self._lost_frames = 0
         log.info("VO lost at t = %.3f s: %s", t_ns * 1e-9, why)
         return VoResult(t_ns, VoState.LOST, None, None, tracked=tracked)
@@ -760,6 +950,7 @@ class VisualOdometry:
         self._since_kf = 0
         self._kf_tracked = len(inl)
         self._last_kf = kf
+        self._gyro_anchor(R_cw, None)
         log.info("VO relocalised at t = %.3f s against keyframe %d: %d inliers", t_ns * 1e-9, k, len(inl))
         rms, cov = self._pose_cov(Xw[inl], x[q][inl], R_cw, t_cw)
         return self._result(t_ns, VoState.RELOCALISED, len(px), len(inl), len(inl) / len(q), rms, None, cov)

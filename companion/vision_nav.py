@@ -117,7 +117,8 @@ def default_ekf_config(camera: CameraSpec, lat_deg: float = 47.397742, **kw) -> 
 def default_vo_config() -> VoConfig:
     """The VO of the live loop: a local bundle adjustment over 7 keyframes (the VO's default is 5).
     On the 372 m flight (tools.vision_flight "loops", replayed) the final drift was 0.62 m with 5,
-    0.52 m with 6, 0.33 m with 7, 0.37 m with 9, at ~25 % more VO time per frame."""
+    0.52 m with 6, 0.33 m with 7, 0.37 m with 9, at ~25 % more VO time per frame (before the VO's
+    gyro prior; with it, 7 keyframes: 0.41 m over 376 m)."""
     return VoConfig(window=7)
 
 

@@ -526,14 +526,15 @@ def _lane_patches(X0, Y0, DX, DY, S, n, P, Q, W, IDX, U, V, SE, OK):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _lane_corners(Hf, W, IDX, n, C00, C10, C01, C11):
-    """Stage 2: the corner heights (loads only)."""
+def _lane_corners(A, W, IDX, n, C00, C10, C01, C11):
+    """Stage 2 (of the solve, and of shading): the four values at each lane's patch corners
+    of the flat grid A, W values a row: heights or texels (loads only)."""
     for k in range(n):
         b = IDX[k]
-        C00[k] = Hf[b]
-        C01[k] = Hf[b + 1]
-        C10[k] = Hf[b + W]
-        C11[k] = Hf[b + W + 1]
+        C00[k] = A[b]
+        C01[k] = A[b + 1]
+        C10[k] = A[b + W]
+        C11[k] = A[b + W + 1]
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
@@ -585,17 +586,6 @@ def _lane_texture(X0, Y0, DX, DY, CZ, S, n, P, Q, W, IDX, U, V, DEP):
         U[k] = min(max(X - i, 0.0), 1.0)
         V[k] = min(max(Y - j, 0.0), 1.0)
         DEP[k] = s * CZ[k] if fin else np.inf
-
-
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _lane_texels(texf, W, IDX, n, C00, C10, C01, C11):
-    """Stage 2 of shading: the four texels (loads only)."""
-    for k in range(n):
-        b = IDX[k]
-        C00[k] = texf[b]
-        C01[k] = texf[b + 1]
-        C10[k] = texf[b + W]
-        C11[k] = texf[b + W + 1]
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
@@ -684,7 +674,7 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                             S[k] = sk
                     # depth and texture
                     _lane_texture(X0, Y0, DX, DY, RL[2], S, n_lane, P, Q, W, IDX, U, V, DEP)
-                    _lane_texels(texf, W, IDX, n_lane, C00, C10, C01, C11)
+                    _lane_corners(texf, W, IDX, n_lane, C00, C10, C01, C11)
                     _lane_shade(n_lane, U, V, DEP, C00, C10, C01, C11, background, SE)   # SE is free now
                     u0 = stx * T2
                     nu = min(T2, w - u0)

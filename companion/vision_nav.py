@@ -118,8 +118,13 @@ def default_vo_config() -> VoConfig:
     """The VO of the live loop: a local bundle adjustment over 7 keyframes (the VO's default is 5).
     On the 372 m flight (tools.vision_flight "loops", replayed) the final drift was 0.62 m with 5,
     0.52 m with 6, 0.33 m with 7, 0.37 m with 9, at ~25 % more VO time per frame (before the VO's
-    gyro prior; with it, 7 keyframes: 0.41 m over 376 m)."""
-    return VoConfig(window=7)
+    gyro prior; with it, 7 keyframes: 0.41 m over 376 m).
+
+    No gyro prior on the VO's poses (`gyro_prior=False`): the filter fuses the gyro itself and
+    takes each VO attitude as an independent measurement; a VO attitude pulled towards the gyro
+    would count the gyro twice, with errors the filter does not know are correlated. With the
+    prior the long flight's final drift was 0.41 m (seed 1) and 0.87 m (seed 2)."""
+    return VoConfig(window=7, gyro_prior=False)
 
 
 def camera_pinhole(spec: CameraSpec) -> PinholeCamera:

@@ -123,6 +123,7 @@ class MavEndpoint:
         self._rx_pending = False     # rxbuf holds unparsed frames (a batch ended at a SETUP_SIGNING)
         self._rxbuf = bytearray()
         self._bad_until = 0          # rxbuf index up to which skipped bytes belong to a bad frame
+        self._sig_until = 0          # rxbuf index up to which bytes are a badly signed frame's signature block
         self._tx_lock = threading.Lock()
         self.rx_messages = 0
         self.rx_bad_crc = 0
@@ -205,6 +206,7 @@ class MavEndpoint:
         n = len(buf)
         pos = 0
         bad_until = self._bad_until
+        sig_until = self._sig_until
         garbage = 0
         bad = 0
         out = []
@@ -236,6 +238,14 @@ class MavEndpoint:
                     break
                 size = buf[start + 1] + _V1_OVERHEAD
             if remaining < size:
+                if start < sig_until:
+                    # a start found inside a badly signed frame's signature block, not complete
+                    # yet: if a whole frame begins where that frame ended, the start was a byte of
+                    # its signature, and waiting would hold the whole frame back
+                    nxt = search(buf, sig_until)
+                    if nxt is not None and self._whole_frame_at(buf, nxt.start()):
+                        pos = nxt.start()
+                        continue
                 break                                      # wait for the rest
             frame = buf[start:start + size]
             try:
@@ -263,6 +273,7 @@ class MavEndpoint:
                     inside = search(buf, pos - _SIGNATURE_LEN, pos)
                     if inside is not None:
                         bad_until = max(bad_until, pos)
+                        sig_until = max(sig_until, pos)
                         pos = inside.start()
                 if not verdict & DELIVER:                  # counted by its reason in the SigningCounters
                     log.debug("%s: dropped %s: unsigned, badly signed or old", self.link.url, msg.get_type())
@@ -277,9 +288,29 @@ class MavEndpoint:
         if pos:
             del buf[:pos]
         self._bad_until = max(0, bad_until - pos)
+        self._sig_until = max(0, sig_until - pos)
         self.rx_garbage_bytes += garbage
         self.rx_bad_crc += bad
         return out
+
+    def _whole_frame_at(self, buf: bytearray, k: int) -> bool:
+        """Whether a complete frame that decodes (CRC and all) begins at buf[k]."""
+        n = len(buf)
+        if buf[k] == MAGIC_V2:
+            if n - k < 3 or buf[k + 2] & ~_SIGNED:
+                return False
+            size = buf[k + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if buf[k + 2] & _SIGNED else 0)
+        else:
+            if n - k < 2:
+                return False
+            size = buf[k + 1] + _V1_OVERHEAD
+        if n - k < size:
+            return False
+        try:
+            msg = self._decoder.decode(buf[k:k + size])
+        except Exception:
+            return False
+        return not isinstance(msg, (mavlink.MAVLink_unknown, mavlink.MAVLink_bad_data))
 
     # ------------------------------------------------------------------ misc
     def stats(self) -> dict[str, int | str]:

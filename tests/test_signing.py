@@ -760,3 +760,22 @@ def test_a_heartbeat_cut_short_in_its_signature_does_not_hide_the_next_frame():
     assert types(msgs) == ["HEARTBEAT", "COMMAND_LONG"]
     assert not msgs[0].get_signed() and msgs[1].get_signed()
     assert fc.stats()["rx_bad_signature"] == 1 and fc.stats()["rx_garbage_bytes"] == 0
+
+
+def test_a_magic_byte_in_a_bad_signature_does_not_hold_back_the_next_frame():
+    """A badly signed frame that ends a read may have been cut short inside its signature block,
+    so the parser looks for a frame start in that block; when the block only holds a magic byte by
+    chance (its length byte claiming more than follows), the next whole frame must not wait
+    behind it for bytes that never come (a GCS's one command would be stuck until it sent again)."""
+    fc, b = signed_fc()
+    intruder, gcs = peer(OTHER_KEY), peer()
+    bad = bytearray(frame(intruder, arm_cmd(intruder)))
+    bad[-4] = mavlink.PROTOCOL_MARKER_V2                        # in the signature: not covered by the CRC
+    bad[-3] = 0xF0                                              # a "length" longer than what follows
+    bad[-2] = 0x00                                              # incompat flags a frame may have
+    b.write(bytes(bad))
+    assert fc.receive() == [] and fc.stats()["rx_bad_signature"] == 1
+    b.write(frame(gcs, arm_cmd(gcs)))
+    msgs = fc.receive()
+    assert types(msgs) == ["COMMAND_LONG"] and msgs[0].get_signed()
+    assert fc.stats()["rx_signed"] == 1 and fc.stats()["rx_bad_crc"] == 0

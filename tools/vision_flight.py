@@ -156,17 +156,13 @@ def _interp_truth(truth: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def umeyama_scale(src: np.ndarray, dst: np.ndarray) -> float:
-    """Scale s of the similarity dst ~ s R src + t (Umeyama 1991) over matched point sets (n, 3)."""
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    xs, xd = src - mu_s, dst - mu_d
-    var_s = float(np.mean(np.sum(xs ** 2, axis=1)))
-    if var_s <= 0:
+    """Scale s of the similarity dst ~ s R src + t (evo's Umeyama fit) over matched point sets (n, 3);
+    nan where the fit is degenerate."""
+    from evo.core.geometry import GeometryException, umeyama_alignment
+    try:
+        return float(umeyama_alignment(src.T, dst.T, with_scale=True)[2])
+    except GeometryException:
         return math.nan
-    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    return float(np.trace(np.diag(D) @ S) / var_s)
 
 
 def scale_truth(node, truth: np.ndarray, window_s: float = 10.0, min_extent_m: float = 2.0) -> np.ndarray:

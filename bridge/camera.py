@@ -30,9 +30,10 @@ the block its centre is in, provided the block is at least as wide as the disc's
 Other tiles use the ball of radius s * a about o + s c, s the ray parameter. Marching
 this "fat ray" through the pyramid gives a lower bound on every first hit in the tile:
 16 x 16 tiles, then 8 x 8, then 4 x 4 where the 8 x 8 bound stopped at an edge. From the
-bound every ray first tries the patch it is over (most rays hit there), then the next
-three, the others run the pyramid descent. The bounds are conservative, so the result is
-the same as marching every ray from the camera, only faster.
+bound every ray first tries the patch it is over (most rays hit there); those that miss
+walk on patch by patch, together (below), and those still going after 32 patches run the
+pyramid descent. The bounds are conservative, so the result is the same as marching every
+ray from the camera, only faster.
 
 Lanes. The 64 rays of an 8 x 8 tile are lanes (row by row, so a row of results is one
 store) that go through each stage together, and the common path is split into loops of one
@@ -41,13 +42,18 @@ it; the root of the patch's quadratic, without branches; the texel weights), whi
 compiler turns into SIMD code, and loops that only load (the corner heights, the texels),
 in which the loads of independent rays overlap instead of each waiting at the end of one
 ray's chain (this CPU has no fast gather). The texels of the first patches are prefetched
-before the solve, so they are in cache when the hits are shaded. The ray table is laid out
+before the solve, so they are in cache when the hits are shaded. The stages, and the
+scalar descent, are inlined into the kernel (numba's inline="always"): as calls, passing
+their arrays (several words each) cost about a tenth of a frame, at the price of about 15 s
+more compilation on first use (cached after that). The ray table is laid out
 per tile in these lanes once per camera; the pyramid keeps a block's maximum, minimum and
-neighbourhood maximum in one 16-byte record, so a block costs one cache line. Only the
-rays that miss their first patch take the scalar paths (next patches, pyramid descent):
-at 15 m about a third of cam0's rays, mostly those that meet tall walls, whose tile
-bound stops where the wall's top enters the block neighbourhood; they are most of the
-cost there.
+neighbourhood maximum in one 16-byte record, so a block costs one cache line. The rays
+that miss their first patch (in the default world 14 % of cam0's at 3 m, 24 % at 6 m,
+46 % at 15 m: near clutter and walls, where the tile's bound stops at the top of something
+in its block neighbourhood) walk on as lanes too: each round is the first-patch test again
+over the lanes still going, packed to the front. Only the few still going after 32
+patches (long descents, past roof edges) take the scalar pyramid descent. These rays are
+most of the cost above 6 m.
 
 No level of detail: every ray meets the grid's own surface, however far it goes. A
 coarser level (a grid of 2^l-cell blocks, mean or subsampled heights) is a surface each of
@@ -167,7 +173,7 @@ class PinholeRadtan:
 _FASTMATH = {"contract", "arcp", "nsz"}   # FMA and reciprocals; never assumes away inf or NaN
 _NUDGE = 1e-7        # grid cells: the point used to pick the block a ray is in, ahead of it
 _MAX_STEPS = 1 << 16     # a grazing ray across the whole grid takes ~2e4
-_FAST_PATCHES = 3        # patches tried along each ray before the pyramid march
+_LANE_WALK = 32          # patches the lanes that miss their first one walk on, together, before the march
 _DISC_MAX_RAD = math.radians(80.0)   # tiles with rays steeper than this bound by descent
 _WALK_PATCHES = 6.0      # solve patch by patch when the stretch to search crosses fewer boundaries
 _REFINE_GAP_M = 0.2      # an 8 x 8 cone stopped by a maximum this far above its block's minimum is split
@@ -297,33 +303,6 @@ def _walk(X0, Y0, Z0, dX, dY, dD, iX, iY, nX, nY, s, s_end, P, Q, H):
 
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
-def _first_patches(X0, Y0, Z0, dX, dY, dD, s, P, Q, H):
-    """The hit in the first few patches the ray is over from s on, if it is there; else
-    -(where to go on from): the ray is clear of the terrain up to there."""
-    if not s < np.inf:
-        return -s
-    nX = _NUDGE if dX > 0.0 else -_NUDGE
-    nY = _NUDGE if dY > 0.0 else -_NUDGE
-    for _ in range(_FAST_PATCHES):
-        Xn = X0 + s * dX + nX
-        Yn = Y0 + s * dY + nY
-        if not (0.0 <= Xn <= P and 0.0 <= Yn <= Q):
-            return -s
-        i = min(int(Xn), P - 1)
-        j = min(int(Yn), Q - 1)
-        sx = ((i + 1 if dX > 0.0 else i) - X0) / dX if dX != 0.0 else np.inf
-        sy = ((j + 1 if dY > 0.0 else j) - Y0) / dY if dY != 0.0 else np.inf
-        se = min(sx, sy)
-        h00, h10, h01, h11 = _corners(H, i, j)
-        if Z0 - (se if dD > 0.0 else s) * dD <= max(max(h00, h10), max(h01, h11)):
-            t = _patch_root(X0, Y0, Z0, dX, dY, dD, s, i, j, h00, h10, h01, h11)
-            if t <= se - s:
-                return s + t   # the ray is over this patch from s until it meets it
-        s = se
-    return -s
-
-
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
 def _march_ray(X0, Y0, Z0, dX, dY, dD, s, lvl, top, P, Q, H, PY, off, ncols, gmax, inside):
     """First hit parameter of one ray from s on (inf if it leaves the world).
 
@@ -476,7 +455,7 @@ def _prefetch(typingctx, ary, idx):
     return sig, codegen
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_prefetch(texf, W, IDX, n):
     """Ask for the texel lines of the lanes' first patches (where most of them hit), to be
     read after the solve."""
@@ -486,7 +465,7 @@ def _lane_prefetch(texf, W, IDX, n):
         _prefetch(texf, b + W)
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_directions(R, inv_m, RL, DX, DY, DD, n):
     """World directions of n lanes (camera-frame rays RL, (3, n)): north and east in grid
     cells, down in metres, per unit ray length (vectorises)."""
@@ -499,7 +478,7 @@ def _lane_directions(R, inv_m, RL, DX, DY, DD, n):
         DD[k] = R[2, 0] * a + R[2, 1] * b + R[2, 2] * c
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_patches(X0, Y0, DX, DY, S, n, P, Q, W, IDX, U, V, SE, OK):
     """Stage 1 of the first-patch test (no loads: vectorises): the patch each lane is over
     at its start S, where the ray leaves it, the start point relative to the patch."""
@@ -525,7 +504,7 @@ def _lane_patches(X0, Y0, DX, DY, S, n, P, Q, W, IDX, U, V, SE, OK):
         OK[k] = ok
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_corners(A, W, IDX, n, C00, C10, C01, C11):
     """Stage 2 (of the solve, and of shading): the four values at each lane's patch corners
     of the flat grid A, W values a row: heights or texels (loads only)."""
@@ -537,7 +516,7 @@ def _lane_corners(A, W, IDX, n, C00, C10, C01, C11):
         C11[k] = A[b + W + 1]
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_roots(Z0, DX, DY, DD, S, n, U, V, SE, OK, C00, C10, C01, C11):
     """Stage 3 (vectorises): _patch_root for every lane without branches. S becomes the
     hit, or -(where to go on from) where the lane's ray does not meet its first patch."""
@@ -571,7 +550,46 @@ def _lane_roots(Z0, DX, DY, DD, S, n, U, V, SE, OK, C00, C10, C01, C11):
         S[k] = s + t if ok & (t <= se) else (-(s + se) if ok else -s0)
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n, P, Q, W, Hf, ML, CDX, CDY, CDD, CS, CIDX, CU, CV, CSE, COK,
+               C00, C10, C01, C11):
+    """The lanes that missed their first patch walk on patch by patch, together: each round
+    is the first-patch test again (the same three stages), on the lanes still going, packed
+    at the front of the C* arrays; ML maps them back. A lane leaves with its hit, or, when
+    it leaves the grid or after _LANE_WALK patches, with S = -(where to go on from)."""
+    m = 0
+    for k in range(n):
+        if S[k] < 0.0 and OK[k]:
+            ML[m] = k
+            CDX[m] = DX[k]
+            CDY[m] = DY[k]
+            CDD[m] = DD[k]
+            CS[m] = -S[k]
+            m += 1
+    for _ in range(_LANE_WALK):
+        if m == 0:
+            return
+        _lane_patches(X0, Y0, CDX, CDY, CS, m, P, Q, W, CIDX, CU, CV, CSE, COK)
+        _lane_corners(Hf, W, CIDX, m, C00, C10, C01, C11)
+        _lane_roots(Z0, CDX, CDY, CDD, CS, m, CU, CV, CSE, COK, C00, C10, C01, C11)
+        going = 0
+        for q in range(m):
+            sq = CS[q]
+            if sq >= 0.0 or not COK[q]:
+                S[ML[q]] = sq          # the hit, or -(the start) for a lane off the grid
+            else:
+                ML[going] = ML[q]
+                CDX[going] = CDX[q]
+                CDY[going] = CDY[q]
+                CDD[going] = CDD[q]
+                CS[going] = -sq
+                going += 1
+        m = going
+    for q in range(m):
+        S[ML[q]] = -CS[q]
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_texture(X0, Y0, DX, DY, CZ, S, n, P, Q, W, IDX, U, V, DEP):
     """Stage 1 of shading (vectorises): the texel cell and weights at each hit, depth."""
     for k in range(n):
@@ -588,7 +606,7 @@ def _lane_texture(X0, Y0, DX, DY, CZ, S, n, P, Q, W, IDX, U, V, DEP):
         DEP[k] = s * CZ[k] if fin else np.inf
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_shade(n, U, V, DEP, C00, C10, C01, C11, background, OUT):
     """Stage 3 of shading (vectorises): bilinear texture, background where there is no hit."""
     for k in range(n):
@@ -632,6 +650,16 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
         C10 = np.empty(n_lane, np.float32)
         C01 = np.empty(n_lane, np.float32)
         C11 = np.empty(n_lane, np.float32)
+        ML = np.empty(n_lane, np.int64)           # the walking lanes, packed
+        CDX = np.empty(n_lane)
+        CDY = np.empty(n_lane)
+        CDD = np.empty(n_lane)
+        CS = np.empty(n_lane)
+        CIDX = np.empty(n_lane, np.int64)
+        CU = np.empty(n_lane)
+        CV = np.empty(n_lane)
+        CSE = np.empty(n_lane)
+        COK = np.empty(n_lane, np.bool_)
         for tx in range(ntx):
             cone = c1[ty, tx]
             dd = R[2, 0] * cone[0] + R[2, 1] * cone[1] + R[2, 2] * cone[2]
@@ -663,15 +691,14 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                     _lane_prefetch(texf, W, IDX, n_lane)
                     _lane_corners(Hf, W, IDX, n_lane, C00, C10, C01, C11)
                     _lane_roots(Z0, DX, DY, DD, S, n_lane, U, V, SE, OK, C00, C10, C01, C11)
-                    # the others try the next patches, then march on
+                    # the others walk on together, then march on one by one
+                    _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n_lane, P, Q, W, Hf, ML, CDX, CDY, CDD, CS, CIDX,
+                               CU, CV, CSE, COK, C00, C10, C01, C11)
                     for k in range(n_lane):
                         sk = S[k]
                         if sk < 0.0:
-                            sk = _first_patches(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, P, Q, H)
-                            if sk < 0.0:
-                                sk = _march_ray(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, LL[k], top, P, Q, H, PY,
-                                                off, ncols, gmax, inside)
-                            S[k] = sk
+                            S[k] = _march_ray(X0, Y0, Z0, DX[k], DY[k], DD[k], -sk, LL[k], top, P, Q, H, PY, off,
+                                              ncols, gmax, inside)
                     # depth and texture
                     _lane_texture(X0, Y0, DX, DY, RL[2], S, n_lane, P, Q, W, IDX, U, V, DEP)
                     _lane_corners(texf, W, IDX, n_lane, C00, C10, C01, C11)

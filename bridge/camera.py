@@ -673,19 +673,25 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                     refine = gap > _REFINE_GAP_M
                     RL = RT[sty, stx]
                     _lane_directions(R, inv_m, RL, DX, DY, DD, n_lane)
-                    # start parameters per quad (4 x 4 cones where the 8 x 8 one stopped at an edge)
-                    for q in range(per3 * per3):
-                        qy = sty * per3 + q // per3
-                        qx = stx * per3 + q % per3
-                        s3, l3 = s2, l2
-                        if refine and qy < c3.shape[0] and qx < c3.shape[1]:
-                            s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
-                                                     Q, PY, off, ncols, gmax)
-                        for ly in range(T3):
-                            k0 = ((q // per3) * T3 + ly) * T2 + (q % per3) * T3
-                            for k in range(k0, k0 + T3):
-                                S[k] = s3 / DD[k] if disc else s3
-                                LL[k] = l3
+                    # start parameters: the sub-tile's bound, or per quad (4 x 4 cones) where
+                    # the 8 x 8 one stopped at an edge
+                    if not refine:
+                        for k in range(n_lane):       # one loop, which vectorises
+                            S[k] = s2 / DD[k] if disc else s2
+                            LL[k] = l2
+                    else:
+                        for q in range(per3 * per3):
+                            qy = sty * per3 + q // per3
+                            qx = stx * per3 + q % per3
+                            s3, l3 = s2, l2
+                            if qy < c3.shape[0] and qx < c3.shape[1]:
+                                s3, l3, _g = _cone_bound(c3[qy, qx], R, X0, Y0, Z0, inv_m, disc, s2, l2, top, P,
+                                                         Q, PY, off, ncols, gmax)
+                            for ly in range(T3):
+                                k0 = ((q // per3) * T3 + ly) * T2 + (q % per3) * T3
+                                for k in range(k0, k0 + T3):
+                                    S[k] = s3 / DD[k] if disc else s3
+                                    LL[k] = l3
                     # the patch under the start point (most rays hit there)
                     _lane_patches(X0, Y0, DX, DY, S, n_lane, P, Q, W, IDX, U, V, SE, OK)
                     _lane_prefetch(texf, W, IDX, n_lane)

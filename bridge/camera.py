@@ -51,9 +51,10 @@ neighbourhood maximum in one 16-byte record, so a block costs one cache line. Th
 that miss their first patch (in the default world 14 % of cam0's at 3 m, 24 % at 6 m,
 46 % at 15 m: near clutter and walls, where the tile's bound stops at the top of something
 in its block neighbourhood) walk on as lanes too: each round is the first-patch test again
-over the lanes still going, packed to the front. Only the few still going after 32
-patches (long descents, past roof edges) take the scalar pyramid descent. These rays are
-most of the cost above 6 m.
+over the lanes still going, packed to the front; where the rays are far (a pixel spans
+more than a cell: beyond 9 m for cam0), they first skip the clear 8 x 8-patch blocks
+together. Only the few still going after 32 patches (long descents, past roof edges) take
+the scalar pyramid descent. These rays are most of the cost above 6 m.
 
 No level of detail: every ray meets the grid's own surface, however far it goes. A
 coarser level (a grid of 2^l-cell blocks, mean or subsampled heights) is a surface each of
@@ -173,6 +174,8 @@ class PinholeRadtan:
 _FASTMATH = {"contract", "arcp", "nsz"}   # FMA and reciprocals; never assumes away inf or NaN
 _NUDGE = 1e-7        # grid cells: the point used to pick the block a ray is in, ahead of it
 _MAX_STEPS = 1 << 16     # a grazing ray across the whole grid takes ~2e4
+_COARSE = 3              # far lanes first skip the clear blocks of this level (8 x 8 patches) ...
+_COARSE_STEPS = 8        # ... for up to this many blocks
 _LANE_WALK = 32          # patches the lanes that miss their first one walk on, together, before the march
 _DISC_MAX_RAD = math.radians(80.0)   # tiles with rays steeper than this bound by descent
 _WALK_PATCHES = 6.0      # solve patch by patch when the stretch to search crosses fewer boundaries
@@ -552,11 +555,15 @@ def _lane_roots(Z0, DX, DY, DD, S, n, U, V, SE, OK, C00, C10, C01, C11):
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
 def _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n, P, Q, W, Hf, ML, CDX, CDY, CDD, CS, CIDX, CU, CV, CSE, COK,
-               C00, C10, C01, C11):
+               C00, C10, C01, C11, pyramid, coarse):
     """The lanes that missed their first patch walk on patch by patch, together: each round
     is the first-patch test again (the same three stages), on the lanes still going, packed
     at the front of the C* arrays; ML maps them back. A lane leaves with its hit, or, when
-    it leaves the grid or after _LANE_WALK patches, with S = -(where to go on from)."""
+    it leaves the grid or after _LANE_WALK patches, with S = -(where to go on from).
+
+    Where the rays are far (coarse: beyond the range at which a pixel spans a cell) their
+    bounds are loose and they cross many patches: there every lane first skips the level
+    _COARSE blocks it stays above (one pyramid record each), as long as all do so."""
     m = 0
     for k in range(n):
         if S[k] < 0.0 and OK[k]:
@@ -566,6 +573,38 @@ def _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n, P, Q, W, Hf, ML, CDX, CDY, CDD,
             CDD[m] = DD[k]
             CS[m] = -S[k]
             m += 1
+    PY, off, ncols = pyramid
+    L = _COARSE
+    oL = off[L]
+    nL = ncols[L]
+    a = m if coarse else 0           # lanes still skipping
+    for q in range(m):
+        COK[q] = True
+    for _ in range(_COARSE_STEPS):
+        if a == 0:
+            break
+        a = 0
+        for q in range(m):
+            dX = CDX[q]
+            dY = CDY[q]
+            dD = CDD[q]
+            s = CS[q]
+            Xn = X0 + s * dX + (_NUDGE if dX > 0.0 else -_NUDGE)
+            Yn = Y0 + s * dY + (_NUDGE if dY > 0.0 else -_NUDGE)
+            ins = (Xn >= 0.0) & (Xn < P) & (Yn >= 0.0) & (Yn < Q)
+            bi = int(min(max(Xn, 0.0), P - 1.0)) >> L
+            bj = int(min(max(Yn, 0.0), Q - 1.0)) >> L
+            xe = min((bi + 1) << L, P) if dX > 0.0 else bi << L
+            ye = min((bj + 1) << L, Q) if dY > 0.0 else bj << L
+            sx = (xe - X0) / dX if dX != 0.0 else np.inf
+            sy = (ye - Y0) / dY if dY != 0.0 else np.inf
+            se = min(sx, sy)
+            mx = np.float64(PY[oL + bi * nL + bj, 0])
+            low = Z0 - (se if dD > 0.0 else s) * dD
+            go = COK[q] & ins & (low > mx)
+            CS[q] = se if go else s
+            COK[q] = go
+            a += go
     for _ in range(_LANE_WALK):
         if m == 0:
             return
@@ -618,7 +657,7 @@ def _lane_shade(n, U, V, DEP, C00, C10, C01, C11, background, OUT):
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
 def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex, PY, off, ncols,
-            top, gmax, background, order, out_img, out_depth):
+            top, gmax, background, order, far, out_img, out_depth):
     """Render (radiance, depth) into out_img, out_depth: rows of tiles in the given order
     over the threads; RT is the ray table in sub-tile lanes (_lane_rays)."""
     nty = c1.shape[0]
@@ -697,9 +736,11 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                     _lane_prefetch(texf, W, IDX, n_lane)
                     _lane_corners(Hf, W, IDX, n_lane, C00, C10, C01, C11)
                     _lane_roots(Z0, DX, DY, DD, S, n_lane, U, V, SE, OK, C00, C10, C01, C11)
-                    # the others walk on together, then march on one by one
+                    # the others walk on together (skipping clear blocks first where the rays
+                    # are far), then march on one by one
+                    coarse = (s2 / dd if disc else s2) > far
                     _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n_lane, P, Q, W, Hf, ML, CDX, CDY, CDD, CS, CIDX,
-                               CU, CV, CSE, COK, C00, C10, C01, C11)
+                               CU, CV, CSE, COK, C00, C10, C01, C11, (PY, off, ncols), coarse)
                     for k in range(n_lane):
                         sk = S[k]
                         if sk < 0.0:
@@ -867,8 +908,12 @@ class HeightFieldRenderer:
         if hit is not None and hit[0] is rays:
             return hit[1:]
         r = np.ascontiguousarray(rays, dtype=np.float32)
+        # the range beyond which a pixel spans more than a cell (the median angle between
+        # neighbouring pixels' rays)
+        u = r / np.linalg.norm(r, axis=2, keepdims=True)
+        pixel_rad = float(np.median(np.arccos(np.clip((u[:, 1:] * u[:, :-1]).sum(axis=2), -1.0, 1.0))))
         cones = (_cones(r, self.tile), _cones(r, self.subtile), _cones(r, self.quad),
-                 _lane_rays(r, self.subtile))
+                 _lane_rays(r, self.subtile), self.world.m_per_px / max(pixel_rad, 1e-12))
         if len(self._cone_cache) > 16:
             self._cone_cache.clear()
         self._cone_cache[key] = (rays,) + cones
@@ -882,7 +927,7 @@ class HeightFieldRenderer:
         p = np.asarray(p_cam_ned, dtype=np.float64).reshape(3)
         if rays.ndim != 3 or rays.shape[2] != 3 or rays.dtype != np.float32:
             raise CameraError(f"renderer: rays must be an (H, W, 3) float32 table, got {rays.shape} {rays.dtype}")
-        c1, c2, c3, lanes = self._tile_cones(rays)
+        c1, c2, c3, lanes, far = self._tile_cones(rays)
         w = self.world
         inv_m = 1.0 / w.m_per_px
         X0 = (p[0] - w.north0_m) * inv_m
@@ -897,7 +942,7 @@ class HeightFieldRenderer:
         _render(X0, Y0, -p[2], R, inv_m, lanes, c1, c2, c3, self.tile, self.subtile, self.quad,
                 rays.shape[0], rays.shape[1], P, Q,
                 self._H, self._tex, self._PY, self._off, self._ncols, self._top,
-                self._gmax, self.background_dn, order, img, depth)
+                self._gmax, self.background_dn, order, far, img, depth)
         return img, depth
 
     def render(self, R_world_cam, p_cam_ned, rays) -> tuple[np.ndarray, np.ndarray]:

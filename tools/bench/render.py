@@ -3,10 +3,10 @@ forward stereo pair (cam1 + cam2), on one core and on all cores, at 3 m, 6 m (th
 demo) and 15 m above the terrain; the cost of a whole cam0 capture (render + exposure +
 noise); and whether three vehicles' cam0 at 30 Hz fit in one core.
 
-    python -m tools.bench.render [--frames 20] [--repeats 3] [--seed 1]
+    python -m tools.bench.render [--frames 20] [--repeats 5] [--seed 1]
 
-The machine may be shared: every pose is rendered `repeats` times and its minimum is kept
-(other jobs only ever add time). Costs are CPU time, the calling thread's on one thread
+The machine may be shared: every pose is rendered `repeats` times, in passes over all
+poses, and its minimum is kept (other jobs only ever add time). Costs are CPU time, the calling thread's on one thread
 (time.thread_time: what the frame takes from the core, not what a busy neighbour adds to
 the wall clock) and the process's on all cores (the sum over the threads); wall-clock
 times are printed beside them.
@@ -84,15 +84,19 @@ def _cpu_clock(threads: int):
     return time.thread_time if threads == 1 else time.process_time
 
 
-def time_min(fn, threads: int, repeats: int) -> tuple[float, float]:
-    """(CPU s, wall s) of fn(), each the minimum over repeats."""
+def time_passes(fns, threads: int, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """(CPU s, wall s) of each fn(), each the minimum over `repeats` passes over all of them
+    (a pass renders every pose once, so one pose's renders are spread over the run and a
+    slow spell of the machine's neighbours does not hit them all)."""
     clock = _cpu_clock(threads)
-    cpu = wall = np.inf
+    cpu = np.full(len(fns), np.inf)
+    wall = np.full(len(fns), np.inf)
     for _ in range(repeats):
-        c0, w0 = clock(), time.perf_counter()
-        fn()
-        w1, c1 = time.perf_counter(), clock()
-        cpu, wall = min(cpu, c1 - c0), min(wall, w1 - w0)
+        for k, fn in enumerate(fns):
+            c0, w0 = clock(), time.perf_counter()
+            fn()
+            w1, c1 = time.perf_counter(), clock()
+            cpu[k], wall[k] = min(cpu[k], c1 - c0), min(wall[k], w1 - w0)
     return cpu, wall
 
 
@@ -104,21 +108,19 @@ def time_case(renderer, rays_list, cam_poses_list, threads: int, repeats: int) -
     def frame(k):
         for rays, cam_poses in zip(rays_list, cam_poses_list):
             renderer.render(*cam_poses[k], rays)
-    ts = [time_min(lambda k=k: frame(k), threads, repeats) for k in range(len(cam_poses_list[0]))]
-    return np.array([t[0] for t in ts]), np.array([t[1] for t in ts])
+    return time_passes([lambda k=k: frame(k) for k in range(len(cam_poses_list[0]))], threads, repeats)
 
 
 def time_capture(model: CameraModel, body_poses, repeats: int) -> tuple[np.ndarray, np.ndarray]:
     """(CPU s, wall s) per cam0 capture (render + exposure + noise), one thread."""
     model.capture(0.0, lambda t: body_poses[0])
-    ts = [time_min(lambda b=b: model.capture(0.0, lambda t: b), 1, repeats) for b in body_poses]
-    return np.array([t[0] for t in ts]), np.array([t[1] for t in ts])
+    return time_passes([lambda b=b: model.capture(0.0, lambda t: b) for b in body_poses], 1, repeats)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20, help="poses per case")
-    ap.add_argument("--repeats", type=int, default=3, help="renders per pose (the minimum is kept)")
+    ap.add_argument("--repeats", type=int, default=5, help="renders per pose (the minimum is kept)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
 
@@ -166,7 +168,8 @@ def main(argv=None) -> int:
             cpu, wall = time_capture(model, poses(world, altitude, args.frames, args.seed), args.repeats)
             capture[altitude] = cpu.mean() * 1e3
             radiance = np.full(model.rays.shape[:2], 100.0, np.float32)
-            sensor, _ = time_min(lambda: model.expose(radiance), 1, 5 * args.repeats)
+            sensor, _ = time_passes([lambda: model.expose(radiance)], 1, 5 * args.repeats)
+            sensor = float(sensor[0])
             print(f"cam0 capture (render + exposure + noise), {altitude:g} m, 1 thread: cpu "
                   f"{cpu.mean() * 1e3:.1f} ms (median {np.median(cpu) * 1e3:.1f}), wall {wall.mean() * 1e3:.1f} ms; "
                   f"of which exposure + noise {sensor * 1e3:.1f} ms")

@@ -611,18 +611,19 @@ def _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n, P, Q, W, Hf, ML, CDX, CDY, CDD,
         _lane_patches(X0, Y0, CDX, CDY, CS, m, P, Q, W, CIDX, CU, CV, CSE, COK)
         _lane_corners(Hf, W, CIDX, m, C00, C10, C01, C11)
         _lane_roots(Z0, CDX, CDY, CDD, CS, m, CU, CV, CSE, COK, C00, C10, C01, C11)
+        # pack the lanes still going to the front, without branches (whether a lane hit is
+        # as good as random): S gets the hit, or -(where to go on from), either way
         going = 0
         for q in range(m):
             sq = CS[q]
-            if sq >= 0.0 or not COK[q]:
-                S[ML[q]] = sq          # the hit, or -(the start) for a lane off the grid
-            else:
-                ML[going] = ML[q]
-                CDX[going] = CDX[q]
-                CDY[going] = CDY[q]
-                CDD[going] = CDD[q]
-                CS[going] = -sq
-                going += 1
+            k = ML[q]
+            S[k] = sq
+            ML[going] = k
+            CDX[going] = CDX[q]
+            CDY[going] = CDY[q]
+            CDD[going] = CDD[q]
+            CS[going] = -sq
+            going += (sq < 0.0) & COK[q]
         m = going
     for q in range(m):
         S[ML[q]] = -CS[q]

@@ -1060,6 +1060,22 @@ class StereoCameraModel:
         return self.left.capture(t_sim_s, state_at), self.right.capture(t_sim_s, state_at)
 
 
+def warm_up(renderer: HeightFieldRenderer) -> None:
+    """Compile the render and exposure kernels, or load them from numba's disk cache, with a
+    16 x 16 view and a throwaway Generator (the cameras' own noise streams are not touched).
+    The first call on a machine that has never run them takes about 30 s; the camera rig
+    makes it when it is built, so the wait is not inside the first frame of a lockstep run,
+    where every peer of the bridge would see it stall."""
+    rays = np.zeros((16, 16, 3), np.float32)
+    rays[..., 2] = 1.0
+    w = renderer.world
+    radiance, _ = renderer.render_radiance(np.eye(3), np.array([w.north0_m, w.east0_m, -renderer._gmax - 1.0]),
+                                           rays)
+    out = np.empty(radiance.shape, np.uint8)
+    _expose(radiance, 1.0, 0.0, 255.0, out)
+    _expose_noisy(np.random.default_rng(0), radiance, 1.0, 0.0, 1.0, 0.0, 255.0, out)
+
+
 def set_render_threads(n: int | None = None) -> int:
     """Threads the renderer uses (numba's pool; None: all cores). Returns the number set."""
     n = numba.config.NUMBA_NUM_THREADS if n is None else int(n)

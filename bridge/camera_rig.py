@@ -21,7 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from airframes.spec import CameraSpec
-from bridge.camera import CameraModel, Frame, HeightFieldRenderer
+from bridge.camera import CameraModel, Frame, HeightFieldRenderer, warm_up
 from common.errors import SflyError
 
 log = logging.getLogger(__name__)
@@ -46,6 +46,7 @@ class CameraRig:
         self._sinks: list[FrameSink] = []
         self.frames = {s.name: 0 for s in cameras}
         self.render_s = 0.0                               # wall time spent capturing (profiling)
+        warm_up(renderer)                                 # compile now, not inside the first frame
 
     def add_sink(self, sink: FrameSink) -> None:
         self._sinks.append(sink)

@@ -43,6 +43,16 @@ def test_rig_triggers_on_the_rate_grid_and_renders_the_pose_at_mid_exposure():
     assert rig.frames == {"cam0": 6}
 
 
+def test_building_the_rig_compiles_the_kernels_without_touching_the_noise_streams():
+    """The rig compiles the render and exposure kernels when it is built (not in the first
+    frame of a lockstep run); that must not draw from the cameras' seeded Generators, or a
+    scenario and a seed would no longer give the frames they gave."""
+    rig = CameraRig([CAM0, CAM0], HeightFieldRenderer(flat_world()), seed=7)
+    fresh = np.random.default_rng(7).spawn(2)
+    for model, g in zip(rig.models, fresh):
+        assert model.rng.bit_generator.state == g.bit_generator.state
+
+
 def test_a_failing_sink_is_dropped_and_the_others_keep_their_frames(caplog):
     rig = CameraRig([CAM0], HeightFieldRenderer(flat_world()), seed=1)
     good = []

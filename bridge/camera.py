@@ -563,7 +563,8 @@ def _lane_walk(X0, Y0, Z0, DX, DY, DD, S, OK, n, P, Q, W, Hf, ML, CDX, CDY, CDD,
 
     Where the rays are far (coarse: beyond the range at which a pixel spans a cell) their
     bounds are loose and they cross many patches: there every lane first skips the level
-    _COARSE blocks it stays above (one pyramid record each), as long as all do so."""
+    _COARSE blocks it stays above (one pyramid record each), until it meets one it gets
+    below, for at most _COARSE_STEPS blocks."""
     m = 0
     for k in range(n):
         if S[k] < 0.0 and OK[k]:

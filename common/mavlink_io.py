@@ -61,6 +61,23 @@ _SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # 10-byte header + CRC
 _V1_OVERHEAD = mavlink.HEADER_LEN_V1 + 2     # 6-byte header + CRC
+_NOT_YET = 0                                 # _frame_size: the header is not all there yet
+_NOISE = -1                                  # _frame_size: no such frame, the magic byte was noise
+
+
+def _frame_size(buf: bytearray, k: int) -> int:
+    """Length of the frame whose magic byte is buf[k], from its header; _NOT_YET or _NOISE."""
+    n = len(buf) - k
+    if buf[k] == MAGIC_V2:
+        if n < 3:
+            return _NOT_YET
+        flags = buf[k + 2]
+        if flags & ~_SIGNED:
+            return _NOISE
+        return buf[k + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if flags & _SIGNED else 0)
+    if n < 2:
+        return _NOT_YET
+    return buf[k + 1] + _V1_OVERHEAD
 _SETUP_SIGNING = mavlink.MAVLINK_MSG_ID_SETUP_SIGNING
 
 _fastcrc_checked = False
@@ -222,22 +239,15 @@ class MavEndpoint:
                 pos = start
                 if found is None:
                     break
-            remaining = n - start
-            if buf[start] == MAGIC_V2:
-                if remaining < 3:
-                    break
-                flags = buf[start + 2]
-                if flags & ~_SIGNED:                       # no such frame: the magic was noise
-                    if start >= bad_until:
-                        garbage += 1
-                    pos = start + 1
-                    continue
-                size = buf[start + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if flags & _SIGNED else 0)
-            else:
-                if remaining < 2:
-                    break
-                size = buf[start + 1] + _V1_OVERHEAD
-            if remaining < size:
+            size = _frame_size(buf, start)
+            if size == _NOT_YET:
+                break
+            if size == _NOISE:
+                if start >= bad_until:
+                    garbage += 1
+                pos = start + 1
+                continue
+            if n - start < size:
                 if start < sig_until:
                     # a start found inside a badly signed frame's signature block, not complete
                     # yet: if a whole frame begins where that frame ended, the start was a byte of
@@ -295,16 +305,8 @@ class MavEndpoint:
 
     def _whole_frame_at(self, buf: bytearray, k: int) -> bool:
         """Whether a complete frame that decodes (CRC and all) begins at buf[k]."""
-        n = len(buf)
-        if buf[k] == MAGIC_V2:
-            if n - k < 3 or buf[k + 2] & ~_SIGNED:
-                return False
-            size = buf[k + 1] + _V2_OVERHEAD + (_SIGNATURE_LEN if buf[k + 2] & _SIGNED else 0)
-        else:
-            if n - k < 2:
-                return False
-            size = buf[k + 1] + _V1_OVERHEAD
-        if n - k < size:
+        size = _frame_size(buf, k)
+        if size <= 0 or len(buf) - k < size:
             return False
         try:
             msg = self._decoder.decode(buf[k:k + size])

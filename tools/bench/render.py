@@ -6,10 +6,10 @@ noise); and whether three vehicles' cam0 at 30 Hz fit in one core.
     python -m tools.bench.render [--frames 20] [--repeats 5] [--seed 1]
 
 The machine may be shared: every pose is rendered `repeats` times, in passes over all
-poses, and its minimum is kept (other jobs only ever add time). Costs are CPU time, the calling thread's on one thread
-(time.thread_time: what the frame takes from the core, not what a busy neighbour adds to
-the wall clock) and the process's on all cores (the sum over the threads); wall-clock
-times are printed beside them.
+poses, and its minimum is kept (other jobs only ever add time). Costs are CPU time, the
+calling thread's on one thread (time.thread_time: what the frame takes from the core, not
+what a busy neighbour adds to the wall clock) and the process's on all cores (the sum over
+the threads); wall-clock times are printed beside them.
 
 The world is synthetic and built here (not bridge/worldgen.py): the default world's size,
 62 m x 52 m at 2 cm/px, ground undulating by 6 cm under a multi-octave texture, 36

@@ -1,7 +1,8 @@
 """Camera rendering cost: ms per frame for the downward camera (cam0, 752x480) and the
 forward stereo pair (cam1 + cam2), on one core and on all cores, at 3 m, 6 m (the vision
-demo) and 15 m above the terrain; the cost of a whole cam0 capture (render + exposure +
-noise); and whether three vehicles' cam0 at 30 Hz fit in one core.
+demo), 12 m (the top of the survey) and 15 m above the terrain; the cost of a whole cam0
+capture (render + exposure + noise); and whether three vehicles' cam0 at 30 Hz fit in one
+core.
 
     python -m tools.bench.render [--frames 20] [--repeats 5] [--seed 1]
 
@@ -14,6 +15,10 @@ the threads); wall-clock times are printed beside them.
 The world is synthetic and built here (not bridge/worldgen.py): the default world's size,
 62 m x 52 m at 2 cm/px, ground undulating by 6 cm under a multi-octave texture, 36
 buildings 2-6 m wide and 2-8.3 m tall with flat roofs, and 80 pieces of clutter 0.2-1 m.
+"ground only" renders the same poses over the same ground (under another texture) without
+the buildings and the clutter: what a frame costs when no ray has to get past anything on
+its way down, so no tighter bound on where the first hits lie can make it cheaper.
+
 Poses: random positions over the middle of the world, random heading, roll and pitch of
 a few degrees, the altitude counted from the terrain under the vehicle. Each case renders
 the same poses; the first render of a case is not timed.
@@ -141,17 +146,19 @@ def main(argv=None) -> int:
           f"per pose the minimum of {args.repeats} renders")
     print(f"{'case':<34s} {'threads':>7s} {'cpu mean':>9s} {'cpu med':>8s} {'cpu p95':>8s} "
           f"{'wall mean':>10s} {'frames/s':>9s}   (ms; frames/s from wall)")
-    altitudes = (3.0, 6.0, 15.0)
+    altitudes = (3.0, 6.0, 12.0, 15.0)
+    ground = HeightFieldRenderer(synthetic_world(args.seed, buildings=0, clutter=0))
     for altitude in altitudes:
         body = poses(world, altitude, args.frames, args.seed)
-        cases = [("mono cam0 752x480", [rays["cam0"]], [camera_poses(CAM0, body)]),
-                 ("stereo cam1+cam2 (per pair)", [rays["cam1"], rays["cam2"]],
-                  [camera_poses(CAM1, body), camera_poses(CAM2, body)])]
-        for name, rl, pl in cases:
-            for threads in sorted({1, cores}):
+        cases = [("mono cam0 752x480", renderer, [rays["cam0"]], [camera_poses(CAM0, body)], {1, cores}),
+                 ("mono cam0, ground only", ground, [rays["cam0"]], [camera_poses(CAM0, body)], {1}),
+                 ("stereo cam1+cam2 (per pair)", renderer, [rays["cam1"], rays["cam2"]],
+                  [camera_poses(CAM1, body), camera_poses(CAM2, body)], {1, cores})]
+        for name, r, rl, pl, thread_counts in cases:
+            for threads in sorted(thread_counts):
                 numba.set_num_threads(threads)
                 try:
-                    cpu, wall = time_case(renderer, rl, pl, threads, args.repeats)
+                    cpu, wall = time_case(r, rl, pl, threads, args.repeats)
                 finally:
                     numba.set_num_threads(cores)
                 cpu, wall = cpu * 1e3, wall * 1e3
@@ -168,7 +175,7 @@ def main(argv=None) -> int:
             cpu, wall = time_capture(model, poses(world, altitude, args.frames, args.seed), args.repeats)
             capture[altitude] = cpu.mean() * 1e3
             radiance = np.full(model.rays.shape[:2], 100.0, np.float32)
-            sensor, _ = time_passes([lambda: model.expose(radiance)], 1, 5 * args.repeats)
+            sensor, _ = time_passes([lambda m=model, r=radiance: m.expose(r)], 1, 5 * args.repeats)
             sensor = float(sensor[0])
             print(f"cam0 capture (render + exposure + noise), {altitude:g} m, 1 thread: cpu "
                   f"{cpu.mean() * 1e3:.1f} ms (median {np.median(cpu) * 1e3:.1f}), wall {wall.mean() * 1e3:.1f} ms; "

@@ -63,6 +63,7 @@ _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2     # 10-byte header + CRC
 _V1_OVERHEAD = mavlink.HEADER_LEN_V1 + 2     # 6-byte header + CRC
 _NOT_YET = 0                                 # _frame_size: the header is not all there yet
 _NOISE = -1                                  # _frame_size: no such frame, the magic byte was noise
+_SETUP_SIGNING = mavlink.MAVLINK_MSG_ID_SETUP_SIGNING
 
 
 def _frame_size(buf: bytearray, k: int) -> int:
@@ -78,7 +79,7 @@ def _frame_size(buf: bytearray, k: int) -> int:
     if n < 2:
         return _NOT_YET
     return buf[k + 1] + _V1_OVERHEAD
-_SETUP_SIGNING = mavlink.MAVLINK_MSG_ID_SETUP_SIGNING
+
 
 _fastcrc_checked = False
 
@@ -306,7 +307,7 @@ class MavEndpoint:
     def _whole_frame_at(self, buf: bytearray, k: int) -> bool:
         """Whether a complete frame that decodes (CRC and all) begins at buf[k]."""
         size = _frame_size(buf, k)
-        if size <= 0 or len(buf) - k < size:
+        if size in (_NOT_YET, _NOISE) or len(buf) - k < size:
             return False
         try:
             msg = self._decoder.decode(buf[k:k + size])

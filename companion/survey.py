@@ -6,12 +6,19 @@ pure-rotation pauses; sampled at 20 Hz and sent to the FCU as SET_POSITION_TARGE
 (position + velocity feed-forward + yaw), the way an onboard computer drives PX4. The node
 switches the FCU to offboard once the vehicle holds after take-off, and hands back to the
 scripted pilot (which lands) when the path ends. Time is the vehicle's time_boot_ms.
+
+Given the map of the area (a 2.5-D height grid: the world's DEM here, the ground station's
+height map on real hardware), the survey keeps clear of its structures: every leg flies at
+least `clearance_m` above the highest surface within `corridor_m` of its ground track.
+A waypoint is raised to the height both its legs need; where the take-off point's own legs
+need more than the hold height, the path climbs there first (and comes down there last).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from pymavlink.dialects.v20 import development as mavlink
 
@@ -58,9 +65,55 @@ class SurveyPath:
         return w[-1, :3].copy(), np.zeros(3), float(w[-1, 3])
 
 
-def survey_path(seed: int, area_n=(0.0, 36.0), area_e=(0.0, 26.0), alt_range_m=(2.0, 12.0)) -> SurveyPath:
+class ObstacleHeights:
+    """The highest surface near a ground track, from a 2.5-D height grid (anything with the World's
+    height_m, m_per_px, north0_m, east0_m): block maxima on a cell_m grid, dilated by the corridor
+    radius plus a block, so the answer never lies below the surface (heights between grid points are
+    bilinear, at most their corners). `origin_ne_m`: the vehicle's local origin in the grid's frame."""
+
+    def __init__(self, grid, corridor_m: float = 1.5, origin_ne_m=(0.0, 0.0), cell_m: float = 0.25):
+        m = float(grid.m_per_px)
+        f = max(1, math.ceil(cell_m / m))
+        h = np.asarray(grid.height_m, dtype=np.float32)
+        h = np.pad(h, ((0, -h.shape[0] % f), (0, -h.shape[1] % f)), mode="edge")
+        blocks = h.reshape(h.shape[0] // f, f, h.shape[1] // f, f).max(axis=(1, 3))
+        self.block_m = f * m
+        half = math.ceil(corridor_m / self.block_m) + 1
+        self.top_m = cv2.dilate(blocks, np.ones((2 * half + 1, 2 * half + 1), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        self.n0 = float(grid.north0_m) - float(origin_ne_m[0])
+        self.e0 = float(grid.east0_m) - float(origin_ne_m[1])
+
+    def along(self, a_ne_m, b_ne_m) -> float:
+        """The highest surface within the corridor of the straight track a -> b (local NED metres)."""
+        a = np.asarray(a_ne_m, dtype=float)[:2]
+        b = np.asarray(b_ne_m, dtype=float)[:2]
+        n = max(2, math.ceil(float(np.linalg.norm(b - a)) / self.block_m) + 1)   # samples a block apart
+        pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        r = np.clip(np.floor((pts[:, 0] - self.n0) / self.block_m).astype(int), 0, self.top_m.shape[0] - 1)
+        c = np.clip(np.floor((pts[:, 1] - self.e0) / self.block_m).astype(int), 0, self.top_m.shape[1] - 1)
+        return float(self.top_m[r, c].max())
+
+
+def clear_of(waypoints: np.ndarray, heights: ObstacleHeights, clearance_m: float) -> np.ndarray:
+    """The waypoints raised so that every leg is clearance_m above the surface along it; the first
+    and last points (the take-off hold) keep their height, with a vertical leg added where needed."""
+    w = np.array(waypoints, dtype=float)
+    need = [heights.along(a, b) + clearance_m for a, b in zip(w[:-1], w[1:])]
+    for k in range(1, len(w) - 1):
+        w[k, 2] = -max(-w[k, 2], need[k - 1], need[k])
+    rows = list(w)
+    if need[0] > -w[0, 2]:
+        rows.insert(1, np.array([w[0, 0], w[0, 1], -need[0], w[0, 3]]))
+    if need[-1] > -w[-1, 2]:
+        rows.insert(len(rows) - 1, np.array([w[-1, 0], w[-1, 1], -need[-1], w[-2, 3]]))
+    return np.array(rows)
+
+
+def survey_path(seed: int, area_n=(0.0, 36.0), area_e=(0.0, 26.0), alt_range_m=(2.0, 12.0),
+                heights: ObstacleHeights | None = None, clearance_m: float = 2.0) -> SurveyPath:
     """A seeded survey over the training area: a lawn-mower of legs at changing heights, heading turns
-    and two turns on the spot; starts and ends above the take-off point."""
+    and two turns on the spot; starts and ends above the take-off point. With `heights` (the area's
+    map), no leg comes within clearance_m of a structure."""
     rng = np.random.default_rng(seed)
     pts = [(0.0, 0.0, -3.0, 0.0)]
     lanes = np.linspace(area_e[0] + 3, area_e[1] - 3, 4)
@@ -75,7 +128,8 @@ def survey_path(seed: int, area_n=(0.0, 36.0), area_e=(0.0, 26.0), alt_range_m=(
             yaw = float(math.remainder(yaw + math.pi * rng.choice((-1, 1)) * rng.uniform(0.5, 1.0), 2 * math.pi))
             pts.append((*pts[-1][:3], yaw))
     pts.append((0.0, 0.0, -3.0, 0.0))
-    return SurveyPath(np.array(pts, dtype=float))
+    w = np.array(pts, dtype=float)
+    return SurveyPath(w if heights is None else clear_of(w, heights, clearance_m))
 
 
 class SurveyNode:

@@ -24,7 +24,7 @@ from common.config import PlanStep, Scenario
 from common.links import memory_pair
 from common.mavlink_io import MavEndpoint
 from companion.euroc import CameraInfo, EurocWriter, GroundTruthSample, ImuInfo, ImuSample
-from companion.survey import SurveyNode, SurveyPath, survey_path
+from companion.survey import ObstacleHeights, SurveyNode, SurveyPath, survey_path
 from tools.recorder import RunRecording
 
 log = logging.getLogger(__name__)
@@ -47,17 +47,22 @@ def imu_info(af: Airframe) -> ImuInfo:
 
 def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo: bool = True,
            scenario: Scenario | None = None, path: SurveyPath | None = None, world: str | None = None) -> dict:
-    """Fly `path` (default: the seeded survey) over the scenario's world (default: the firefighter
-    area) and write the EuRoC folder `out`. The cameras are the bridge's (bridge.camera_rig):
-    exposure, saturation, noise, motion blur and the camera-IMU time offset as the airframe has them."""
+    """Fly `path` (default: the seeded survey, planned clear of the world's structures: the world is
+    built once more for that, about 2 s) over the scenario's world (default: the firefighter area)
+    and write the EuRoC folder `out`. The cameras are the bridge's (bridge.camera_rig): exposure,
+    saturation, noise, motion blur and the camera-IMU time offset as the airframe has them."""
     from tools.sim import Simulation
 
-    path = path or survey_path(seed)
+    base = scenario or Scenario()
+    world_name = world or base.world or "firefighter"
+    if path is None:
+        from bridge.worldgen import scenario_world
+        terrain = scenario_world(world_name, seed, base.world_margin_m)
+        path = survey_path(seed, heights=ObstacleHeights(terrain) if terrain is not None else None)
     start_s = 8.0
     end_s = start_s + path.duration_s() + 2.0
-    base = scenario or Scenario()
     names = tuple(c.name for c in _airframe(base).cameras if stereo or c.name == "cam0")
-    sc = dataclasses.replace(base, seed=seed, vehicles=1, world=world or base.world or "firefighter", cameras=names,
+    sc = dataclasses.replace(base, seed=seed, vehicles=1, world=world_name, cameras=names,
                              plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", 3.0), PlanStep(end_s + 1.0, "land")))
     total_s = duration_s if duration_s is not None else end_s + 10.0
     sim = Simulation(sc, gcs_url=None, speed=0)
@@ -118,7 +123,8 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
     length = float(np.sum(np.linalg.norm(np.diff(path.waypoints[:, :3], axis=0), axis=1)))
     return {"sim_time_s": sim.t_us * 1e-6, "wall_time_s": wall, "frames": sum(v.cameras.frames.values()),
             "render_wall_s": v.cameras.render_s, "cameras": list(names),
-            "path_length_m": length, "survey_completed": node.done, "landed": not v.fcu.commander.armed}
+            "path_length_m": length, "survey_completed": node.done, "landed": not v.fcu.commander.armed,
+            "collisions": v.bridge.collisions}
 
 
 def _airframe(sc: Scenario) -> Airframe:

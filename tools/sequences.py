@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import SflyError
-from companion.survey import SurveyPath, survey_path
+from companion.survey import SurveyPath
 
 D = np.deg2rad
 
@@ -78,10 +78,11 @@ SEQUENCES = {s.name: s for s in (
 )}
 
 
-def sequence_path(name: str | None, seed: int) -> tuple[SurveyPath, str | None]:
-    """(path, world name or None for the scenario's) for a sequence name; None: the seeded survey."""
+def sequence_path(name: str | None, seed: int) -> tuple[SurveyPath | None, str | None]:
+    """(path, world name or None for the scenario's) for a sequence name; None or "survey": no path
+    (record() plans the seeded survey over the world it flies in)."""
     if name is None or name == "survey":
-        return survey_path(seed), None
+        return None, None
     if name not in SEQUENCES:
         raise SflyError(f"unknown sequence '{name}' (known: survey, {', '.join(SEQUENCES)})")
     s = SEQUENCES[name]

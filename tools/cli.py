@@ -257,8 +257,9 @@ def cmd_record(args) -> int:
     dataclasses.replace(sc or Scenario(), seed=seed).validate()      # the seed is used before the flight
     path, world = sequence_path(args.sequence, seed)
     s = record(out, seed=seed, duration_s=args.duration, stereo=not args.mono, scenario=sc, path=path, world=world)
+    hits = f", {s['collisions']} flights into structures" if s["collisions"] else ""
     print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, {args.sequence or 'survey'} "
-          f"{s['path_length_m']:.0f} m{'' if s['survey_completed'] else ', cut short'}) in {s['wall_time_s']:.1f} s")
+          f"{s['path_length_m']:.0f} m{'' if s['survey_completed'] else ', cut short'}{hits}) in {s['wall_time_s']:.1f} s")
     print(f"EuRoC data set: {out}")
     return 0
 

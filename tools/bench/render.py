@@ -1,8 +1,9 @@
 """Camera rendering cost: ms per frame for the downward camera (cam0, 752x480) and the
 forward stereo pair (cam1 + cam2), on one core and on all cores, at 3 m, 6 m (the vision
-demo), 12 m (the top of the survey) and 15 m above the terrain; the cost of a whole cam0
-capture (render + exposure + noise); and whether three vehicles' cam0 at 30 Hz fit in one
-core.
+demo), 12 m (the top of the survey) and 15 m above the terrain; the same along the survey
+that `sfly record` flies over the default world (the firefighter area); the cost of a whole
+cam0 capture (render + exposure + noise); and whether three vehicles' cam0 at 30 Hz fit in
+one core.
 
     python -m tools.bench.render [--frames 20] [--repeats 5] [--seed 1]
 
@@ -21,7 +22,10 @@ its way down, so no tighter bound on where the first hits lie can make it cheape
 
 Poses: random positions over the middle of the world, random heading, roll and pitch of
 a few degrees, the altitude counted from the terrain under the vehicle. Each case renders
-the same poses; the first render of a case is not timed.
+the same poses; the first render of a case is not timed. "survey": `frames` poses evenly
+spaced in time along companion.survey.survey_path(seed) over bridge.worldgen's
+firefighter_area(seed) (2-12 m above the datum, at least 2 m above the structures), with
+roll and pitch of a few degrees: the default scenario's views, trees, roofs and walls.
 """
 from __future__ import annotations
 
@@ -36,7 +40,9 @@ import numpy as np
 from airframes.firefly import CAM0, CAM1, CAM2
 from bridge.camera import CameraModel, HeightFieldRenderer, PinholeRadtan
 from bridge.world import World
+from bridge.worldgen import firefighter_area
 from common.rotations import euler_to_quat, quat_to_dcm
+from companion.survey import ObstacleHeights, survey_path
 
 BUDGET_FPS = 3 * 30.0          # three vehicles' downward cameras
 
@@ -73,6 +79,18 @@ def poses(world: World, altitude_m: float, n: int, seed: int):
         north, east = rng.uniform(-15.0, 15.0), rng.uniform(-12.0, 12.0)
         q = euler_to_quat(rng.normal(0, 0.05), rng.normal(0, 0.05), rng.uniform(-np.pi, np.pi))
         out.append((q, np.array([north, east, -(world.height_at(north, east) + altitude_m)])))
+    return out
+
+
+def survey_poses(world: World, n: int, seed: int):
+    """n body poses evenly spaced in time along the seeded survey over `world` (vehicle 1's origin
+    is the world's), with roll and pitch of a few degrees."""
+    path = survey_path(seed, heights=ObstacleHeights(world))
+    rng = np.random.default_rng(seed)
+    out = []
+    for t in np.linspace(0.0, path.duration_s(), n + 2)[1:-1]:
+        p, _, yaw = path.sample(t)
+        out.append((euler_to_quat(rng.normal(0, 0.05), rng.normal(0, 0.05), yaw), p))
     return out
 
 
@@ -144,17 +162,23 @@ def main(argv=None) -> int:
           f"built in {t_world:.1f} s; pyramid {renderer.levels} levels in {t_pyr:.2f} s; "
           f"first render (JIT or cache load) {t_first:.1f} s; {cores} cores; "
           f"per pose the minimum of {args.repeats} renders")
+    ground = HeightFieldRenderer(synthetic_world(args.seed, buildings=0, clutter=0))
+    t0 = time.perf_counter()
+    default = firefighter_area(args.seed)
+    views = [(f"{a:g} m", renderer, ground, poses(world, a, args.frames, args.seed)) for a in (3.0, 6.0, 12.0, 15.0)]
+    views.append(("survey", HeightFieldRenderer(default), None, survey_poses(default, args.frames, args.seed)))
+    print(f"default world (survey) {default.shape[1]}x{default.shape[0]} cells, built with its renderer and "
+          f"path in {time.perf_counter() - t0:.1f} s")
     print(f"{'case':<34s} {'threads':>7s} {'cpu mean':>9s} {'cpu med':>8s} {'cpu p95':>8s} "
           f"{'wall mean':>10s} {'frames/s':>9s}   (ms; frames/s from wall)")
-    altitudes = (3.0, 6.0, 12.0, 15.0)
-    ground = HeightFieldRenderer(synthetic_world(args.seed, buildings=0, clutter=0))
-    for altitude in altitudes:
-        body = poses(world, altitude, args.frames, args.seed)
-        cases = [("mono cam0 752x480", renderer, [rays["cam0"]], [camera_poses(CAM0, body)], {1, cores}),
-                 ("mono cam0, ground only", ground, [rays["cam0"]], [camera_poses(CAM0, body)], {1}),
-                 ("stereo cam1+cam2 (per pair)", renderer, [rays["cam1"], rays["cam2"]],
+    for view, r_full, r_ground, body in views:
+        cases = [("mono cam0 752x480", r_full, [rays["cam0"]], [camera_poses(CAM0, body)], {1, cores}),
+                 ("mono cam0, ground only", r_ground, [rays["cam0"]], [camera_poses(CAM0, body)], {1}),
+                 ("stereo cam1+cam2 (per pair)", r_full, [rays["cam1"], rays["cam2"]],
                   [camera_poses(CAM1, body), camera_poses(CAM2, body)], {1, cores})]
         for name, r, rl, pl, thread_counts in cases:
+            if r is None:
+                continue
             for threads in sorted(thread_counts):
                 numba.set_num_threads(threads)
                 try:
@@ -162,7 +186,7 @@ def main(argv=None) -> int:
                 finally:
                     numba.set_num_threads(cores)
                 cpu, wall = cpu * 1e3, wall * 1e3
-                label = f"{name}, {altitude:g} m"
+                label = f"{name}, {view}"
                 print(f"{label:<34s} {threads:>7d} {cpu.mean():9.1f} {np.median(cpu):8.1f} "
                       f"{np.percentile(cpu, 95):8.1f} {wall.mean():10.1f} {1e3 / wall.mean():9.1f}")
 
@@ -170,24 +194,24 @@ def main(argv=None) -> int:
     numba.set_num_threads(1)
     capture = {}
     try:
-        for altitude in altitudes:
-            model = CameraModel(CAM0, renderer, rng=np.random.default_rng(args.seed))
-            cpu, wall = time_capture(model, poses(world, altitude, args.frames, args.seed), args.repeats)
-            capture[altitude] = cpu.mean() * 1e3
+        for view, r_full, _, body in views:
+            model = CameraModel(CAM0, r_full, rng=np.random.default_rng(args.seed))
+            cpu, wall = time_capture(model, body, args.repeats)
+            capture[view] = cpu.mean() * 1e3
             radiance = np.full(model.rays.shape[:2], 100.0, np.float32)
             sensor, _ = time_passes([lambda m=model, r=radiance: m.expose(r)], 1, 5 * args.repeats)
             sensor = float(sensor[0])
-            print(f"cam0 capture (render + exposure + noise), {altitude:g} m, 1 thread: cpu "
-                  f"{cpu.mean() * 1e3:.1f} ms (median {np.median(cpu) * 1e3:.1f}), wall {wall.mean() * 1e3:.1f} ms; "
-                  f"of which exposure + noise {sensor * 1e3:.1f} ms")
+            print(f"cam0 capture (render + exposure + noise), {view}, 1 thread: cpu "
+                  f"{cpu.mean() * 1e3:.1f} ms (median {np.median(cpu) * 1e3:.1f}, p95 {np.percentile(cpu, 95) * 1e3:.1f}), "
+                  f"wall {wall.mean() * 1e3:.1f} ms; of which exposure + noise {sensor * 1e3:.1f} ms")
     finally:
         numba.set_num_threads(cores)
 
     print(f"budget: {BUDGET_FPS:.0f} downward frames/s (3 vehicles x 30 Hz) on one core: "
           f"< {1e3 / BUDGET_FPS:.1f} ms per capture")
-    for altitude, ms in capture.items():
+    for view, ms in capture.items():
         load = BUDGET_FPS * ms / 1e3
-        print(f"  at {altitude:g} m: {ms:.1f} ms/capture (cpu) -> {load * 100:.0f} % of a core: "
+        print(f"  {view}: {ms:.1f} ms/capture (cpu) -> {load * 100:.0f} % of a core: "
               f"{'fits' if load < 1.0 else 'does NOT fit'}")
     return 0
 

@@ -47,17 +47,17 @@ def imu_info(af: Airframe) -> ImuInfo:
 
 def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo: bool = True,
            scenario: Scenario | None = None, path: SurveyPath | None = None, world: str | None = None) -> dict:
-    """Fly `path` (default: the seeded survey, planned clear of the world's structures: the world is
-    built once more for that, about 2 s) over the scenario's world (default: the firefighter area)
-    and write the EuRoC folder `out`. The cameras are the bridge's (bridge.camera_rig): exposure,
-    saturation, noise, motion blur and the camera-IMU time offset as the airframe has them."""
+    """Fly `path` (default: the seeded survey, planned clear of the world's structures) over the
+    scenario's world (default: the firefighter area) and write the EuRoC folder `out`. The cameras
+    are the bridge's (bridge.camera_rig): exposure, saturation, noise, motion blur and the
+    camera-IMU time offset as the airframe has them."""
+    from bridge.worldgen import scenario_world
     from tools.sim import Simulation
 
     base = scenario or Scenario()
     world_name = world or base.world or "firefighter"
+    terrain = scenario_world(world_name, seed, base.world_margin_m)
     if path is None:
-        from bridge.worldgen import scenario_world
-        terrain = scenario_world(world_name, seed, base.world_margin_m)
         path = survey_path(seed, heights=ObstacleHeights(terrain) if terrain is not None else None)
     start_s = 8.0
     end_s = start_s + path.duration_s() + 2.0
@@ -65,7 +65,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
     sc = dataclasses.replace(base, seed=seed, vehicles=1, world=world_name, cameras=names,
                              plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", 3.0), PlanStep(end_s + 1.0, "land")))
     total_s = duration_s if duration_s is not None else end_s + 10.0
-    sim = Simulation(sc, gcs_url=None, speed=0)
+    sim = Simulation(sc, gcs_url=None, speed=0, world=terrain)
     v = sim.vehicles[0]
     a, b = memory_pair("survey")
     v.fcu.add_link(MavEndpoint(b, sysid=v.sysid, compid=1), internal=True)

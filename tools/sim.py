@@ -75,7 +75,8 @@ def gcs_url_for(base_url: str | None, index: int) -> str | None:
 
 class Simulation:
     def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
-                 out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None):
+                 out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None,
+                 world=None):
         self.scenario = scenario
         self.out_dir = out_dir
         self.airframe = airframes.load(scenario.airframe, scenario.jsbsim_model)
@@ -88,7 +89,9 @@ class Simulation:
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         from bridge.worldgen import scenario_world
-        self.world = scenario_world(scenario.world, scenario.seed, scenario.world_margin_m)
+        # `world`: the scenario's world built already (by a caller that planned on it)
+        self.world = world if world is not None else scenario_world(scenario.world, scenario.seed,
+                                                                    scenario.world_margin_m)
         self.camera_specs = scenario_cameras(scenario, self.airframe) if self.world is not None else []
         self.renderer = None
         if self.camera_specs:

@@ -22,6 +22,7 @@ from autopilot.fcu import Fcu, FcuConfig
 from autopilot.telemetry import ONBOARD_RATES_HZ
 from bridge.fdm import FlightDynamics
 from bridge.hil import BridgeConfig, BridgeError, HilBridge
+from bridge.world import World
 from common import geodesy
 from common.config import FailureStep, Origin, Scenario, write_effective
 from common.errors import SflyError
@@ -76,7 +77,7 @@ def gcs_url_for(base_url: str | None, index: int) -> str | None:
 class Simulation:
     def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
                  out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None,
-                 world=None):
+                 world: World | None = None):
         self.scenario = scenario
         self.out_dir = out_dir
         self.airframe = airframes.load(scenario.airframe, scenario.jsbsim_model)

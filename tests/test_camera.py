@@ -15,7 +15,7 @@ import numba
 import numpy as np
 import pytest
 
-from airframes.firefly import CAM0, CAM1, FIREFLY, STEREO
+from airframes.firefly import CAM0, FIREFLY, STEREO
 from airframes.spec import CameraSpecError, Exposure
 from bridge.camera import (
     CameraError,
@@ -28,6 +28,10 @@ from bridge.world import World
 
 M = 0.02                                           # grid spacing of every test world
 R_DOWN = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])   # cam0 level: x east, y south, z down
+# a level body's camera looking forward, pitched 20 deg down (the old forward stereo mount): columns x
+# right (east), y down tilted back, z forward 20 deg down
+R_FORWARD_20 = np.array([[0.0, -math.sin(math.radians(20)), math.cos(math.radians(20))], [1.0, 0.0, 0.0],
+                         [0.0, math.cos(math.radians(20)), math.sin(math.radians(20))]])
 
 
 def rot(axis, deg) -> np.ndarray:
@@ -135,9 +139,14 @@ def test_airframe_cameras(cam):
     assert T[2, 3] > 0                                              # under the CG
     hfov, _, dfov = cam.fov_deg()
     assert 85 < hfov < 110 and dfov > 100                           # wide-angle (EuRoC cam0 lens)
-    assert STEREO.baseline_m == pytest.approx(0.11) and STEREO.rate_hz == 20.0
-    z1 = np.array(CAM1.T_body_camera)[:3, 2]
-    assert z1[0] > 0.9 and math.degrees(math.asin(z1[2])) == pytest.approx(20.0)   # forward, 20 deg down
+    # the mapping pair: nadir beside cam0 and parallel to it, the baseline along camera x (body right),
+    # cam2 to the right of cam1 (a rectified left/right pair), at 3 Hz: every 10th cam0 trigger
+    assert STEREO.baseline_m == pytest.approx(0.30) and STEREO.rate_hz == 3.0
+    assert CAM0.rate_hz % STEREO.rate_hz == 0
+    T1, T2 = np.array(STEREO.left.T_body_camera), np.array(STEREO.right.T_body_camera)
+    assert np.array_equal(T1[:3, :3], T[:3, :3]) and np.array_equal(T2[:3, :3], T[:3, :3])
+    right_in_left = T1[:3, :3].T @ (T2[:3, 3] - T1[:3, 3])
+    assert np.allclose(right_in_left, [0.30, 0.0, 0.0])
     with pytest.raises(CameraSpecError):
         dataclasses.replace(CAM0, T_body_camera=((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, -1, 0), (0, 0, 0, 1)))
 
@@ -233,7 +242,7 @@ def test_render_equals_brute_force_first_hit(cam):
     rays = cam.ray_table()
     H = world.height_m.astype(np.float64)
     for R, p in ((rot([0.3, 1.0, 0.1], 30.0) @ rot([0, 0, 1], -50) @ R_DOWN, np.array([-1.0, 2.0, -9.0])),
-                 (np.array(CAM1.T_body_camera)[:3, :3], np.array([-6.0, -4.0, -2.5]))):   # forward, grazing
+                 (R_FORWARD_20, np.array([-6.0, -4.0, -2.5]))):   # forward, grazing
         _, depth = r.render(R, p, rays)
         d = rays[::7, ::7].astype(np.float64) @ R.T
         ref = np.array([_first_hit_brute((p[0] - world.north0_m) / M, (p[1] - world.east0_m) / M, -p[2],
@@ -464,7 +473,8 @@ def test_frame_time_and_pose():
     assert f.camera == "cam0" and f.depth_m.shape == (480, 752)
     left, right = StereoCameraModel(STEREO, r, rng=2).capture(1.25, state_at)
     assert (left.camera, right.camera) == ("cam1", "cam2") and left.t_ns == right.t_ns
-    assert np.linalg.norm(left.pose[1] - right.pose[1]) == pytest.approx(0.11)
+    assert np.linalg.norm(left.pose[1] - right.pose[1]) == pytest.approx(0.30)
+    assert np.allclose(left.pose[0], R_DOWN) and np.allclose(right.pose[0], R_DOWN)   # both parallel to cam0
 
 
 def test_motion_blur_averages_over_the_exposure():

@@ -1,5 +1,6 @@
 """Camera rendering cost: ms per frame for the downward camera (cam0, 752x480) and the
-forward stereo pair (cam1 + cam2), on one core and on all cores, at 3 m, 6 m (the vision
+nadir mapping stereo pair (cam1 + cam2; beside it, the forward pair pitched 20 deg down that
+the airframe had before, for comparison), on one core and on all cores, at 3 m, 6 m (the vision
 demo), 12 m (the top of the survey) and 15 m above the terrain; the same along the survey
 that `sfly record` flies over the default world (the firefighter area); the cost of a whole
 cam0 capture (render + exposure + noise); and whether three vehicles' cam0 at 30 Hz fit in
@@ -37,6 +38,9 @@ import cv2
 import numba
 import numpy as np
 
+import dataclasses
+import math
+
 from airframes.firefly import CAM0, CAM1, CAM2
 from bridge.camera import CameraModel, HeightFieldRenderer, PinholeRadtan
 from bridge.world import World
@@ -45,6 +49,16 @@ from common.rotations import euler_to_quat, quat_to_dcm
 from companion.survey import ObstacleHeights, survey_path
 
 BUDGET_FPS = 3 * 30.0          # three vehicles' downward cameras
+
+
+def forward_pair(baseline_m: float = 0.11, pitch_deg: float = 20.0):
+    """The forward stereo pair the airframe had until issue 16 (EuRoC's VI-Sensor: 0.11 m, pitched
+    20 deg down, 10 cm ahead of the CG): what the nadir pair is compared with."""
+    a = math.radians(pitch_deg)
+    R = ((0.0, -math.sin(a), math.cos(a)), (1.0, 0.0, 0.0), (0.0, math.cos(a), math.sin(a)))
+    T = lambda y: tuple(R[i] + ((0.10, y, 0.02)[i],) for i in range(3)) + ((0.0, 0.0, 0.0, 1.0),)
+    return (dataclasses.replace(CAM1, name="cam1", T_body_camera=T(-baseline_m / 2)),
+            dataclasses.replace(CAM2, name="cam2", T_body_camera=T(baseline_m / 2)))
 
 
 def _noise(rng, shape, cells_amps) -> np.ndarray:
@@ -154,6 +168,7 @@ def main(argv=None) -> int:
     renderer = HeightFieldRenderer(world)
     t_pyr = time.perf_counter() - t0
     rays = {s.name: PinholeRadtan.from_spec(s).ray_table() for s in (CAM0, CAM1, CAM2)}
+    FWD1, FWD2 = forward_pair()
     t0 = time.perf_counter()
     renderer.render(np.eye(3), np.array([0.0, 0.0, -20.0]), rays["cam0"])
     t_first = time.perf_counter() - t0
@@ -169,13 +184,15 @@ def main(argv=None) -> int:
     views.append(("survey", HeightFieldRenderer(default), None, survey_poses(default, args.frames, args.seed)))
     print(f"default world (survey) {default.shape[1]}x{default.shape[0]} cells, built with its renderer and "
           f"path in {time.perf_counter() - t0:.1f} s")
-    print(f"{'case':<34s} {'threads':>7s} {'cpu mean':>9s} {'cpu med':>8s} {'cpu p95':>8s} "
+    print(f"{'case':<44s} {'threads':>7s} {'cpu mean':>9s} {'cpu med':>8s} {'cpu p95':>8s} "
           f"{'wall mean':>10s} {'frames/s':>9s}   (ms; frames/s from wall)")
     for view, r_full, r_ground, body in views:
         cases = [("mono cam0 752x480", r_full, [rays["cam0"]], [camera_poses(CAM0, body)], {1, cores}),
                  ("mono cam0, ground only", r_ground, [rays["cam0"]], [camera_poses(CAM0, body)], {1}),
-                 ("stereo cam1+cam2 (per pair)", r_full, [rays["cam1"], rays["cam2"]],
-                  [camera_poses(CAM1, body), camera_poses(CAM2, body)], {1, cores})]
+                 ("stereo cam1+cam2 nadir (per pair)", r_full, [rays["cam1"], rays["cam2"]],
+                  [camera_poses(CAM1, body), camera_poses(CAM2, body)], {1, cores}),
+                 ("stereo forward 20 deg (per pair)", r_full, [rays["cam1"], rays["cam2"]],
+                  [camera_poses(FWD1, body), camera_poses(FWD2, body)], {1})]
         for name, r, rl, pl, thread_counts in cases:
             if r is None:
                 continue
@@ -187,7 +204,7 @@ def main(argv=None) -> int:
                     numba.set_num_threads(cores)
                 cpu, wall = cpu * 1e3, wall * 1e3
                 label = f"{name}, {view}"
-                print(f"{label:<34s} {threads:>7d} {cpu.mean():9.1f} {np.median(cpu):8.1f} "
+                print(f"{label:<44s} {threads:>7d} {cpu.mean():9.1f} {np.median(cpu):8.1f} "
                       f"{np.percentile(cpu, 95):8.1f} {wall.mean():10.1f} {1e3 / wall.mean():9.1f}")
 
     # the whole capture: render + exposure + noise, one core

@@ -45,8 +45,19 @@ microseconds, and 6 digits on positions; it is not reused here). evo turns times
 float seconds: exact to the ns for simulation times (below ~100 days), not for EuRoC's
 epoch stamps (1.4e9 s, float64 steps of 0.24 us there); that is evo's limit, not the files'.
 
-Images: 8-bit PNG through Pillow (a dependency of matplotlib; OpenCV is not a declared
-dependency), mono H x W as EuRoC, or H x W x 3 in OpenCV's BGR order (as cv2.imread returns).
+Images: 8-bit PNG, mono H x W as EuRoC, or H x W x 3 in OpenCV's BGR order (as cv2.imread
+returns). Written by our own encoder (`encode_png`): every row PNG filter "Up", the filtered rows
+deflated by zlib-ng with Huffman coding only (no string matching: a simulated sensor's noise
+leaves little for it to find). Per 752 x 480 frame of the default world that takes ~2 ms and
+~200 kB, where Pillow at compress_level 1 took ~20 ms and ~220 kB and OpenCV's imencode ~11-19
+ms (level 0: 8 ms and 362 kB). The bytes are a function of the pixels alone (no time, no
+encoder state). Read with Pillow (a dependency of matplotlib).
+
+A writer made with `frame_queue=N` (N > 0) encodes and writes frames on its own thread behind
+a queue of N frames: write_frame checks the frame, copies it and returns; it blocks while the
+queue is full (back-pressure: nothing is dropped), and each frame's data.csv row is appended
+once its PNG is on disk, in the order given. zlib releases the GIL, so the encoding overlaps
+the caller's work. An encoding or disk error is raised by the next write_frame or by close().
 
 Numbers are written with Python's shortest round-trip repr, so a reader gets back the very
 float64 that was written. YAML floats always carry a '.' (PyYAML reads `1e-05` as a string).
@@ -63,6 +74,7 @@ import io
 import json
 import math
 import re
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -358,7 +370,7 @@ class EurocWriter:
     """
 
     def __init__(self, root: Path | str, *, imu: ImuInfo | None = None,
-                 body_comment: str = BODY_COMMENT, groundtruth_comment: str = GT_COMMENT):
+                 body_comment: str = BODY_COMMENT, groundtruth_comment: str = GT_COMMENT, frame_queue: int = 0):
         self.root = Path(root)
         self.mav0 = self.root / "mav0"
         if self.mav0.exists():
@@ -375,6 +387,8 @@ class EurocWriter:
         self._gt: _Stream | None = None
         self._tum: IO[str] | None = None
         self._closed = False
+        self._frames = _FrameWriter(frame_queue) if frame_queue > 0 else None
+        self.encode_s = 0.0                   # time spent encoding PNGs (on the writer's thread if any)
 
     # ---- set-up
 
@@ -423,14 +437,26 @@ class EurocWriter:
                 or (img.ndim == 3 and img.shape[2] not in (1, 3)):
             raise EurocError(f"{cam_name}: image shape {img.shape} does not match the sensor.yaml "
                              f"resolution {info.width} x {info.height} (mono or 3 channels)")
+        if self._frames is not None:
+            self._frames.check()
         stream.check_time(t, cam_name)
         name = f"{t}.png"
         path = stream.path.parent / "data" / name
-        path.write_bytes(_encode_png(img))
+        if self._frames is not None:
+            self._frames.put((self, stream, t, name, path, np.array(img, copy=True)))
+        else:
+            self._store_frame(stream, t, name, path, img)
+        return path
+
+    def _store_frame(self, stream: _Stream, t: int, name: str, path: Path, img: np.ndarray) -> None:
+        import time
+        w0 = time.perf_counter()
+        data = encode_png(img)
+        self.encode_s += time.perf_counter() - w0
+        path.write_bytes(data)
         stream.f.write(f"{t},{name}\n")
         stream.f.flush()
         stream.count += 1
-        return path
 
     def write_imu(self, samples: ImuSample | Iterable[ImuSample]) -> None:
         self._check_open()
@@ -492,6 +518,7 @@ class EurocWriter:
         if self._closed:
             return
         self._closed = True
+        error = self._frames.close() if self._frames is not None else None
         for s in (*self._cam_streams.values(), self._imu, self._gt):
             if s is not None:
                 s.close()
@@ -508,6 +535,8 @@ class EurocWriter:
         if self._gt is not None:
             _write_text(self.mav0 / GT_DIR / "sensor.yaml", _gt_yaml(self._gt_comment))
         _write_text(self.mav0 / "body.yaml", _body_yaml(self._body_comment))
+        if error is not None:
+            raise error
 
     def _check_open(self) -> None:
         if self._closed:
@@ -518,6 +547,43 @@ class EurocWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _FrameWriter:
+    """The writer thread of EurocWriter(frame_queue=N): frames in order, behind a bounded queue."""
+
+    def __init__(self, size: int):
+        import queue
+        import threading
+        self.q: queue.Queue = queue.Queue(maxsize=size)
+        self.error: EurocError | None = None
+        self.thread = threading.Thread(target=self._run, name="euroc-frames", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self.q.get()
+            if job is None:
+                return
+            if self.error is not None:
+                continue                              # after a failure: drain, so the producer never blocks
+            writer, stream, t, name, path, img = job
+            try:
+                writer._store_frame(stream, t, name, path, img)
+            except Exception as exc:                  # noqa: BLE001 (handed to the caller's thread)
+                self.error = EurocError(f"{path}: could not write the frame ({type(exc).__name__}: {exc})")
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def put(self, job) -> None:
+        self.q.put(job)                               # blocks while the queue is full
+
+    def close(self) -> EurocError | None:
+        self.q.put(None)
+        self.thread.join()
+        return self.error
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -587,15 +653,32 @@ def _body_yaml(comment: str) -> str:
 
 # --------------------------------------------------------------------------- PNG
 
-def _encode_png(img: np.ndarray) -> bytes:
-    from PIL import Image  # Pillow: a dependency of matplotlib, so always installed
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    import zlib
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)))
 
+
+def encode_png(img: np.ndarray) -> bytes:
+    """An 8-bit PNG of a mono (H x W) or BGR (H x W x 3) image: filter Up on every row, deflated
+    by zlib-ng with Huffman coding only (see the module docstring for why, and what it costs)."""
+    from zlib_ng import zlib_ng
+
+    img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
-    pil = Image.fromarray(np.ascontiguousarray(img if img.ndim == 2 else img[:, :, ::-1]))
-    buf = io.BytesIO()
-    pil.save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
+    h, w = img.shape[:2]
+    if img.ndim == 2:
+        rows, colour_type = img, 0
+    else:
+        rows, colour_type = img[:, :, ::-1].reshape(h, w * 3), 2          # BGR -> RGB
+    filtered = np.empty((h, rows.shape[1] + 1), np.uint8)
+    filtered[:, 0] = 2                                                     # filter type Up
+    filtered[0, 1:] = rows[0]                                              # (the row above the first is zeros)
+    np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])                 # modulo 256
+    z = zlib_ng.compressobj(1, zlib_ng.DEFLATED, 15, 9, zlib_ng.Z_HUFFMAN_ONLY)
+    idat = z.compress(filtered) + z.flush()
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour_type, 0, 0, 0))
+            + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b""))
 
 
 def load_image(path: Path | str) -> np.ndarray:

@@ -363,7 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
     f.set_defaults(func=cmd_fly)
 
-    from tools import params_cli
+    from tools import map as map_cli, params_cli
+    map_cli.register(sub)
     params_cli.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 

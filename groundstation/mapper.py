@@ -1,0 +1,272 @@
+"""The ground station's mapper: several vehicles' keyframes and stereo frames into one map.
+
+Stages, in order (each a module of groundstation.mapping with its DEFAULT_CONF):
+
+1. keyframes: each vehicle's VO keyframes into the store (groundstation.keyframes), in the
+   order a live stream delivers them;
+2. closures: each keyframe queries the place index of those before it, verified matches are
+   loop closures (groundstation.mapping.closures); the index is the map file's `place_` tables;
+3. scale: each vehicle's metres per VO unit from its stereo pair (groundstation.mapping.scale);
+4. pose graph: vehicles gravity-aligned, scaled, joined by their closures, optimised
+   (groundstation.mapping.posegraph);
+5. bundle adjustment over every keyframe and landmark (groundstation.mapping.bundle);
+6. the sparse map into MAP/map.sqlite (groundstation.mapdb), keyframe poses as TUM;
+7. dense: every stereo frame's pose from its keyframe, SGBM points into the occupancy grid,
+   the height map, its mesh, the texture (groundstation.mapping.stereo ... texture).
+
+Offline (`sfly map DIR`) `map_recording` runs them over recorded folders; online a `Mapper`
+takes keyframes as they arrive (`add_keyframes`) and builds on demand (`build`): the same code.
+Nothing here plots or prints; tools/map.py does (figures, Rerun, the summary line).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import SflyError
+from groundstation import mapdb
+from groundstation.keyframes import MapInputError, VehicleData, calibration_differences, find_vehicles, load_vehicle
+from groundstation.mapping import bundle, closures, posegraph, scale
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONF = {
+    "closures": {},
+    "scale": {},
+    "posegraph": {},
+    "bundle": {},
+    "dense": {
+        "enabled": True,
+        "cell_m": 0.1,
+        "stereo_every": 1,            # every n-th stereo frame into the grid
+        "margin_m": 14.0,             # the grid reaches this far beyond the keyframes' positions
+        "threshold": 0.5,
+        "min_hits": 5,
+        "free_every": 4,
+    },
+}
+
+
+@dataclass
+class MapResult:
+    sparse: posegraph.SparseMap
+    stats: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    heightmap: object | None = None
+    mesh: object | None = None
+    texture: object | None = None
+    components: list = field(default_factory=list)   # lists of vehicle names mapped together
+
+
+class _Timer:
+    def __init__(self, out: dict):
+        self.out = out
+
+    def __call__(self, name: str):
+        timer = self
+
+        class _T:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.out[name] = timer.out.get(name, 0.0) + time.perf_counter() - self.t0
+        return _T()
+
+
+class Mapper:
+    """The stages over vehicles whose keyframes arrive in any interleaving."""
+
+    def __init__(self, out: Path | str, conf: dict | None = None, vocabulary=None):
+        from groundstation.place.index import PlaceIndex
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.conf = {k: ({**v, **(conf or {}).get(k, {})} if isinstance(v, dict) else v)
+                     for k, v in DEFAULT_CONF.items()}
+        self.db = mapdb.create(self.out / "map.sqlite")
+        self.index = PlaceIndex(self.db, vocabulary)
+        self.detector = closures.ClosureDetector(self.index, self.conf["closures"])
+        self.vehicles: list[VehicleData] = []
+        self.timings: dict[str, float] = {}
+        self._time = _Timer(self.timings)
+        self.warnings: list[str] = []
+
+    def add_vehicle(self, v: VehicleData) -> int:
+        """A vehicle; its keyframes already in `v.keyframes` are not yet indexed (see add_keyframes)."""
+        self.vehicles.append(v)
+        return self.detector.add_vehicle(v)
+
+    def add_keyframes(self, vi: int, records) -> int:
+        """Keyframes of vehicle vi as they arrive: stored, queried for closures, indexed."""
+        v = self.vehicles[vi]
+        n = 0
+        with self._time("closures"):
+            for r in records:
+                if v.add([r]):
+                    self.detector.add(vi, len(v.keyframes) - 1)
+                    n += 1
+        return n
+
+    def index_stored(self) -> None:
+        """Offline: every vehicle's stored keyframes through the closure stage, in arrival order."""
+        with self._time("closures"):
+            for vi, k in closures.arrival_order(self.vehicles):
+                self.detector.add(vi, k)
+        self.index.commit()
+
+    # ------------------------------------------------------------------ build
+    def build(self) -> MapResult:
+        conf = self.conf
+        vs = self.vehicles
+        offsets = list(np.cumsum([0] + [len(v.keyframes) for v in vs[:-1]]))
+        with self._time("scale"):
+            scales = [self._scale(v) for v in vs]
+        cl = closures.to_closures(self.detector.closures, offsets, lambda vi, k: scales[vi](vs[vi].keyframes[k].t_ns))
+        with self._time("pose graph"):
+            m = posegraph.initial_map(vs, scales, cl, offsets)
+            pg = posegraph.optimise_pose_graph(m, conf["posegraph"])
+        with self._time("bundle adjustment"):
+            ba = bundle.bundle_adjust(m, conf["bundle"])
+        res = MapResult(m, timings_s=self.timings, warnings=self.warnings)
+        res.components = [[v.name for vi, v in enumerate(vs) if m.component[m.offsets[vi]] == c]
+                          for c in sorted({int(m.component[o]) for o in m.offsets})]
+        res.stats = {"posegraph": pg, "bundle": ba, "closures": self._closure_counts(m),
+                     "closure_stats": vars(self.detector.stats),
+                     "scale_m_per_unit": {v.name: float(np.median([scales[vi](k.t_ns) for k in v.keyframes]))
+                                          for vi, v in enumerate(vs)}}
+        with self._time("write sparse"):
+            self._write_sparse(m)
+        with self._time("dense"):
+            self._dense(res)
+        return res
+
+    def _scale(self, v: VehicleData) -> scale.ScaleTrack:
+        from groundstation.mapping.stereo import stereo_rig
+        if v.stereo is None:
+            raise MapInputError(f"{v.name}: no stereo pair (cam1 + cam2) in {v.folder}: the metric scale is unknown")
+        rig = stereo_rig(*v.stereo)
+        try:
+            return scale.vehicle_scale(v, lambda left, right: rig.cloud(left, right).points_m.astype(np.float64),
+                                       self.conf["scale"])
+        except scale.ScaleError as exc:
+            raise MapInputError(str(exc)) from None
+
+    def _closure_counts(self, m: posegraph.SparseMap) -> dict:
+        within = sum(m.vehicle_of(c.ref) == m.vehicle_of(c.query) for c in m.closures)
+        pairs = sorted({tuple(sorted((m.vehicles[m.vehicle_of(c.ref)].name, m.vehicles[m.vehicle_of(c.query)].name)))
+                        for c in m.closures if m.vehicle_of(c.ref) != m.vehicle_of(c.query)})
+        return {"within": int(within), "between": len(m.closures) - int(within), "pairs": [list(p) for p in pairs]}
+
+    def _write_sparse(self, m: posegraph.SparseMap) -> None:
+        from companion.euroc import GroundTruthSample, write_tum_ns
+        from common.rotations import dcm_to_quat
+        mapdb.write_sparse(self.db, m, lambda c: "within" if m.vehicle_of(c.ref) == m.vehicle_of(c.query) else "between")
+        folder = self.out / "keyframes"
+        folder.mkdir(exist_ok=True)
+        for vi, v in enumerate(m.vehicles):
+            rows = []
+            for g in m.indices(vi):
+                T = m.T_map_body(g)
+                rows.append(GroundTruthSample(m.keyframe(g).t_ns, tuple(T[:3, 3]), tuple(dcm_to_quat(T[:3, :3]))))
+            write_tum_ns(folder / f"{v.name}.tum", rows,
+                         header=f"# {v.name} keyframes after the bundle adjustment: T_map_body (map frame NED, metres; "
+                                "body FRD), simulation time in s. timestamp tx ty tz qx qy qz qw\n")
+
+    # ------------------------------------------------------------------ dense
+    def stereo_frames(self, m: posegraph.SparseMap, vi: int):
+        """(t_ns, left path, right path, T_map_left) of vehicle vi's stereo frames: each frame's VO
+        pose relative to its nearest keyframe (in metres by that keyframe's scale), on the keyframe's
+        map pose."""
+        v = m.vehicles[vi]
+        if v.stereo is None:
+            return
+        reader = v.reader()
+        left, right = v.stereo
+        T_c0_left = np.linalg.inv(v.T_body_cam0) @ np.asarray(left.T_BS, float)
+        rights = dict(reader.frames(right.name))
+        kf_t = np.array([k.t_ns for k in v.keyframes])
+        ft, fT = v.frame_t_ns, v.frame_T_world_cam
+        every = int(self.conf["dense"]["stereo_every"])
+        for n, (t, lpath) in enumerate(reader.frames(left.name)):
+            if n % every or t not in rights:
+                continue
+            j = int(np.clip(np.searchsorted(ft, t), 0, len(ft) - 1))
+            if ft[j] != t or not np.all(np.isfinite(fT[j])):
+                continue
+            k = int(np.argmin(np.abs(kf_t - t)))
+            g = m.offsets[vi] + k
+            D = np.linalg.inv(v.keyframes[k].T_world_cam) @ fT[j]
+            D[:3, 3] *= m.scale_m[g]
+            yield t, lpath, rights[t], m.T_map_cam[g] @ D @ T_c0_left
+
+    def _dense(self, res: MapResult) -> None:
+        from companion.euroc import EurocReader
+        from groundstation.mapping import heightmap, mesh
+        from groundstation.mapping.occupancy import GridSpec, OccupancyConfig, OccupancyGrid
+        from groundstation.mapping.stereo import stereo_rig, to_map
+        m, dc = res.sparse, self.conf["dense"]
+        if not dc["enabled"]:
+            return
+        frames = [(vi, *f) for vi in range(len(m.vehicles)) if m.component[m.offsets[vi]] == m.component[0]
+                  for f in self.stereo_frames(m, vi)]
+        if not frames:
+            self.warnings.append("no stereo frames: no height map")
+            return
+        centres = np.array([f[4][:3, 3] for f in frames])
+        ground = self._ground_down(m, frames[:: max(1, len(frames) // 12)])
+        lo = centres[:, :2].min(axis=0) - dc["margin_m"]
+        hi = centres[:, :2].max(axis=0) + dc["margin_m"]
+        spec = GridSpec((float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1])),
+                        (float(min(centres[:, 2].min(), ground - 12.0)), float(ground + 1.5)), dc["cell_m"])
+        grid = OccupancyGrid(spec, OccupancyConfig(free_every=int(dc["free_every"])))
+        bad = 0
+        for vi, t, lpath, rpath, T in frames:
+            v = m.vehicles[vi]
+            try:
+                L, R = EurocReader.load(lpath), EurocReader.load(rpath)
+            except SflyError:
+                bad += 1
+                continue
+            cloud = to_map(stereo_rig(*v.stereo).cloud(L, R), T)
+            grid.insert(cloud.points_m, cloud.origin_m)
+        if bad:
+            self.warnings.append(f"{bad} stereo frames unreadable (skipped)")
+        hm = heightmap.extract_heightmap(grid, threshold=dc["threshold"], min_hits=dc["min_hits"],
+                                         datum_down_m=ground)
+        heightmap.save_heightmap(hm, self.out)
+        res.heightmap = hm
+        res.mesh = mesh.heightmap_mesh(hm)
+        res.stats["dense"] = {"stereo_frames": len(frames) - bad, "grid_shape": list(spec.shape),
+                              "observed_cells": int(hm.observed.sum())}
+
+    def _ground_down(self, m, frames) -> float:
+        """The map-frame down of the ground: the median of the deepest tenth of a few frames' points
+        (the datum of the height map: the area's ground level, as the world's DEM has it)."""
+        from companion.euroc import EurocReader
+        from groundstation.mapping.stereo import stereo_rig, to_map
+        downs = []
+        for vi, t, lpath, rpath, T in frames:
+            v = m.vehicles[vi]
+            cloud = to_map(stereo_rig(*v.stereo).cloud(EurocReader.load(lpath), EurocReader.load(rpath)), T)
+            if len(cloud.points_m):
+                downs.append(np.percentile(cloud.points_m[:, 2], 90))
+        if not downs:
+            raise MapInputError("no stereo frame has points: the ground is not seen")
+        return float(np.median(downs))
+
+
+def map_recording(root: Path | str, out: Path | str, conf: dict | None = None, vocabulary=None) -> MapResult:
+    """`sfly map DIR --out MAP`: every vehicle folder under DIR mapped into MAP."""
+    folders = find_vehicles(root)
+    mapper = Mapper(out, conf, vocabulary)
+    with mapper._time("load"):
+        for f in folders:
+            mapper.add_vehicle(load_vehicle(f))
+    mapper.warnings.extend(calibration_differences(mapper.vehicles))
+    mapper.index_stored()
+    return mapper.build()

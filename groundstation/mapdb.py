@@ -71,6 +71,7 @@ def create(path: Path | str) -> sqlite3.Connection:
     con.executemany("INSERT INTO meta VALUES (?, ?)", [("application", APPLICATION),
                                                        ("schema_version", str(SCHEMA_VERSION)),
                                                        ("frame", "map: NED, gravity-aligned, metres")])
+    con.commit()
     return con
 
 

@@ -16,7 +16,7 @@ component of its own, mapped in its own frame of the same kind and reported.
 Nodes are T_map_cam0 (Pose3) per keyframe; edges:
 - odometry between consecutive keyframes of a vehicle: the VO's relative pose, translation in
   metres by the vehicle's scale at that time;
-- loop closures (within and between vehicles), Cauchy-robust;
+- loop closures (within and between vehicles), Huber-robust;
 - gravity: each keyframe's tilt from its IMU specific force (AttitudeFactorPose3), loose.
 """
 from __future__ import annotations
@@ -251,7 +251,9 @@ def optimise_pose_graph(m: SparseMap, conf: dict | None = None) -> dict:
         n_odo += 1
     loop_base = gtsam.noiseModel.Diagonal.Sigmas(np.array([c["loop_rot_sigma_rad"]] * 3
                                                           + [c["loop_trans_sigma_m"]] * 3))
-    loop_model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), loop_base)
+    # Huber, not Cauchy: a verified closure far from a drifted estimate must still pull it (Cauchy would
+    # write it off as an outlier at the first iteration)
+    loop_model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(3.0), loop_base)
     n_loop = 0
     for cl in m.closures:
         if m.component[cl.ref] != m.component[cl.query]:

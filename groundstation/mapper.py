@@ -163,19 +163,20 @@ class Mapper:
         return {"within": int(within), "between": len(m.closures) - int(within), "pairs": [list(p) for p in pairs]}
 
     def _write_sparse(self, m: posegraph.SparseMap) -> None:
-        from companion.euroc import GroundTruthSample, write_tum_ns
         from common.rotations import dcm_to_quat
+        from companion.euroc import ns_to_seconds_text
         mapdb.write_sparse(self.db, m, lambda c: "within" if m.vehicle_of(c.ref) == m.vehicle_of(c.query) else "between")
         folder = self.out / "keyframes"
         folder.mkdir(exist_ok=True)
         for vi, v in enumerate(m.vehicles):
-            rows = []
+            lines = [f"# {v.name} keyframes after the bundle adjustment: T_map_body (map frame NED, metres; body "
+                     "FRD); simulation time, s\n# timestamp tx ty tz qx qy qz qw\n"]
             for g in m.indices(vi):
                 T = m.T_map_body(g)
-                rows.append(GroundTruthSample(m.keyframe(g).t_ns, tuple(T[:3, 3]), tuple(dcm_to_quat(T[:3, :3]))))
-            write_tum_ns(folder / f"{v.name}.tum", rows,
-                         header=f"# {v.name} keyframes after the bundle adjustment: T_map_body (map frame NED, metres; "
-                                "body FRD), simulation time in s. timestamp tx ty tz qx qy qz qw\n")
+                w, x, y, z = dcm_to_quat(T[:3, :3])
+                lines.append(f"{ns_to_seconds_text(m.keyframe(g).t_ns)} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} "
+                             f"{x:.9f} {y:.9f} {z:.9f} {w:.9f}\n")
+            (folder / f"{v.name}.tum").write_text("".join(lines))
 
     # ------------------------------------------------------------------ dense
     def stereo_frames(self, m: posegraph.SparseMap, vi: int):

@@ -24,7 +24,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from companion.vo.features import PinholeCamera
-from groundstation.mapping.posegraph import SparseMap, _matrix, _pose3, add_gauge, add_gravity, odometry_edges
+from groundstation.mapping.posegraph import SparseMap, _matrix, _pose3, add_gauge, add_gravity, level, odometry_edges
 
 log = logging.getLogger(__name__)
 
@@ -189,6 +189,7 @@ def bundle_adjust(m: SparseMap, conf: dict | None = None) -> dict:
             m.landmarks[lm] = positions[lm]
             m.landmark_obs[lm] = live
     figures["landmarks_kept"] = len(m.landmarks)
+    figures["levelled_deg"] = level(m)
     return figures
 
 

@@ -17,7 +17,8 @@ Nodes are T_map_cam0 (Pose3) per keyframe; edges:
 - odometry between consecutive keyframes of a vehicle: the VO's relative pose, translation in
   metres by the vehicle's scale at that time;
 - loop closures (within and between vehicles), Huber-robust;
-- gravity: each keyframe's tilt from its IMU specific force (AttitudeFactorPose3), loose.
+- gravity: each keyframe's tilt from its IMU specific force (AttitudeFactorPose3), loose;
+  after the optimisation each component is levelled as a whole by the mean of them (`level`).
 """
 from __future__ import annotations
 
@@ -210,6 +211,47 @@ def down_in_cam(v: VehicleData, kf) -> np.ndarray | None:
     return v.T_body_cam0[:3, :3].T @ d_body
 
 
+def level(m: SparseMap) -> dict:
+    """Turn each component of the map about its first keyframe so that the IMU's specific force,
+    averaged over the component's keyframes (in their map attitudes), points up (-z): an
+    optimisation holds the first keyframe's pose as the gauge, and the rest of the map may lean
+    on it by the small tilt errors of that one keyframe's attitude; the average over all of them is
+    what gravity says. Landmarks are turned with it. Returns the tilt removed per component (deg)."""
+    out = {}
+    for comp in sorted({int(c) for c in m.component}):
+        acc = []
+        for vi, v in enumerate(m.vehicles):
+            if int(m.component[m.offsets[vi]]) != comp:
+                continue
+            R_cb = v.T_body_cam0[:3, :3].T
+            for g, kf in zip(m.indices(vi), v.keyframes):
+                if kf.accel_body_mps2 is not None:
+                    acc.append(m.T_map_cam[g][:3, :3] @ (R_cb @ kf.accel_body_mps2))
+        if not acc:
+            continue
+        up = np.sum(acc, axis=0)
+        up /= np.linalg.norm(up)
+        target = np.array([0.0, 0.0, -1.0])
+        axis = np.cross(up, target)
+        ang = math.atan2(np.linalg.norm(axis), float(np.dot(up, target)))
+        out[comp] = math.degrees(ang)
+        if ang < 1e-9:
+            continue
+        import cv2
+        R = cv2.Rodrigues(axis / np.linalg.norm(axis) * ang)[0]
+        g0 = int(np.flatnonzero(m.component == comp)[0])
+        o = m.T_map_cam[g0][:3, 3].copy()
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R, o - R @ o
+        sel = m.component == comp
+        m.T_map_cam[sel] = M @ m.T_map_cam[sel]
+        if m.landmarks:
+            for key, P in m.landmarks.items():
+                if int(m.component[m.landmark_obs[key][0][0]]) == comp:
+                    m.landmarks[key] = R @ (P - o) + o
+    return out
+
+
 def add_gravity(graph, m: SparseMap, sigma_rad: float) -> int:
     model = gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad)
     n = 0
@@ -269,5 +311,6 @@ def optimise_pose_graph(m: SparseMap, conf: dict | None = None) -> dict:
     after = graph.error(result)
     for g in range(m.n):
         m.T_map_cam[g] = _matrix(result.atPose3(X(g)))
+    tilt = level(m)
     return {"odometry_edges": n_odo, "loop_edges": n_loop, "gravity_factors": n_grav,
-            "error_before": float(before), "error_after": float(after)}
+            "error_before": float(before), "error_after": float(after), "levelled_deg": tilt}

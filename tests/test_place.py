@@ -226,9 +226,21 @@ def test_incremental_in_memory_file_scores_as_the_vectors_and_survives_reopening
     idx.close()
     with PlaceIndex(path, create=False) as again:
         assert np.allclose(again.scores(q), brute, atol=1e-5)
+        assert [i for i, _ in again.query_sql(q, 3)] == [c.image_id for c in again.query(q, 3)]
         r = again.image(4)
         assert r.prev_id == 2 and np.allclose(r.R_cam_prev, np.eye(3)) and np.allclose(r.cov, np.eye(6))
         assert np.allclose(r.accel_body_mps2, [0, 0, -9.81]) and r.gyro_dt_s == pytest.approx(0.1)
+    # without the postings table the index ranks the same (it reads only the bags of words)
+    lean = tmp_path / "lean.sqlite"
+    with PlaceIndex(lean, postings=False) as idx:
+        for i, b in enumerate(bows):
+            idx.add(rec(i), b)
+    with PlaceIndex(lean, create=False) as idx:
+        assert not idx.postings and np.allclose(idx.scores(q), brute, atol=1e-5)
+        assert idx.conn.execute("SELECT COUNT(*) FROM place_postings").fetchone()[0] == 0
+        with pytest.raises(PlaceIndexError, match="no postings"):
+            idx.query_sql(q)
+    assert lean.stat().st_size < 0.5 * path.stat().st_size
 
 
 # ------------------------------------------------------------------ the database file
@@ -339,6 +351,24 @@ def test_a_rotation_prior_removes_most_outliers_before_ransac_and_a_wrong_one_re
     assert _rot_deg(v.T_cam_world[:3, :3], R_true) < 0.2
     wrong = cv2.Rodrigues(np.radians([0.0, 0.0, 30.0]))[0] @ R_true
     assert not verify_pnp(s["px"], s["qdesc"], s["desc"], s["X"], CAM, conf, R_cam_world_prior=wrong).accepted
+
+
+def test_a_predicted_pose_guides_matching(scene):
+    import cv2
+    target, q = scene["queries"][0]
+    cand = scene["db"][target]
+    T_true = np.linalg.inv(q.T_world_cam)
+    T_pred = T_true.copy()
+    T_pred[:3, :3] = cv2.Rodrigues(np.radians([1.0, -1.0, 1.5]))[0] @ T_true[:3, :3]
+    T_pred[:3, 3] += (0.15, -0.1, 0.1)
+    free = verify_keyframes(q, cand, CAM)
+    v = verify_pnp(q.px, q.desc, cand.desc, cand.point_positions(), CAM, T_cam_world_prior=T_pred)
+    assert v.accepted, v.reason
+    assert v.n_inliers >= free.n_inliers and v.inlier_ratio > free.inlier_ratio
+    assert np.linalg.norm(v.T_cam_world[:3, 3] - T_true[:3, 3]) < 0.10
+    far = T_true.copy()
+    far[:3, 3] += far[:3, :3] @ np.array([6.0, 0.0, 0.0])            # predicted 6 m off: nothing where expected
+    assert not verify_pnp(q.px, q.desc, cand.desc, cand.point_positions(), CAM, T_cam_world_prior=far).accepted
 
 
 def test_matching_is_one_to_one_and_ratio_tested():

@@ -24,6 +24,7 @@ Schema (version 1; `SCHEMA_VERSION`)
         schema_version  '1'
         vocabulary      the vocabulary's digest (16 hex digits): another vocabulary is refused
         n_words, k, depth
+        postings        '1' if place_postings is written, '0' if it is left empty
 
     place_images                     one row per image (keyframe)
         id           INTEGER PRIMARY KEY       image id, 1, 2, ... in the order added
@@ -204,11 +205,17 @@ class PlaceIndex:
 
     `db` is a path (the file is created if absent) or an open sqlite3 connection (the
     mapper's map.sqlite; the caller keeps owning it). With create=False a database without
-    place tables is refused (the localiser loading a map)."""
+    place tables is refused (the localiser loading a map).
+
+    `postings`: whether a new index writes the inverted lists to place_postings (one row per
+    word and image: about 45 KB per image on disk and most of the time an add takes) besides the
+    bags of words in place_images, which are all that the index itself reads back. Fixed when
+    the index is created (place_meta 'postings'); without them `query_sql` is refused."""
 
     def __init__(self, db: sqlite3.Connection | str | Path, vocabulary: Vocabulary | None = None,
-                 create: bool = True):
+                 create: bool = True, postings: bool = True):
         self.vocabulary = vocabulary if vocabulary is not None else default_vocabulary()
+        self.postings = bool(postings)
         if isinstance(db, sqlite3.Connection):
             self.conn, self._owns, self.name = db, False, "place index"
         else:
@@ -257,7 +264,8 @@ class PlaceIndex:
                     self.conn.execute(stmt)
                 self.conn.executemany("INSERT INTO place_meta (key, value) VALUES (?, ?)", [
                     ("format", FORMAT), ("schema_version", str(SCHEMA_VERSION)), ("vocabulary", voc.digest),
-                    ("n_words", str(voc.n_words)), ("k", str(voc.k)), ("depth", str(voc.depth))])
+                    ("n_words", str(voc.n_words)), ("k", str(voc.k)), ("depth", str(voc.depth)),
+                    ("postings", "1" if self.postings else "0")])
             return
         if meta.get("format") != FORMAT:
             raise PlaceIndexError(f"{self.name}: place_meta says format {meta.get('format')!r}, expected {FORMAT!r}")
@@ -267,6 +275,7 @@ class PlaceIndex:
         if meta.get("vocabulary") != voc.digest:
             raise PlaceIndexError(f"{self.name}: built with vocabulary {meta.get('vocabulary')}, "
                                   f"this is {voc.digest} ({voc.n_words} words)")
+        self.postings = meta.get("postings", "1") == "1"
 
     def _load(self) -> None:
         """The in-memory copy: per image its id, vehicle, time and bag of words."""
@@ -304,16 +313,36 @@ class PlaceIndex:
         self._n = n + 1
 
     def _rebuild(self) -> None:
-        n = self._n
-        if n == 0:
+        """Merge the images added since the last rebuild into the compressed rows: the new
+        postings of each word go after its old ones (rows stay in order), by vectorised
+        scatter, without sorting the old ones again."""
+        n, f = self._n, self._frozen
+        if n == f:
             return
-        words = np.concatenate([b.words for b in self._bows]).astype(np.int64)
-        weights = np.concatenate([b.weights for b in self._bows])
-        rows = np.repeat(np.arange(n, dtype=np.int32), [len(b) for b in self._bows])
+        W = self.vocabulary.n_words
+        new = self._bows[f:]
+        words = np.concatenate([b.words for b in new]).astype(np.int64)
+        weights = np.concatenate([b.weights for b in new])
+        rows = np.repeat(np.arange(f, n, dtype=np.int32), [len(b) for b in new])
         order = np.argsort(words, kind="stable")
-        self._indptr = np.searchsorted(words[order], np.arange(self.vocabulary.n_words + 1)).astype(np.int64)
-        self._post_row = np.ascontiguousarray(rows[order])
-        self._post_w = np.ascontiguousarray(weights[order])
+        words, weights, rows = words[order], weights[order], rows[order]
+        cnt_new = np.bincount(words, minlength=W)
+        before = np.concatenate([[0], np.cumsum(cnt_new)])               # new postings of lower words
+        old_indptr = self._indptr
+        indptr = old_indptr + before
+        total = len(self._post_row) + len(words)
+        post_row = np.empty(total, np.int32)
+        post_w = np.empty(total, np.float32)
+        if len(self._post_row):
+            word_of_old = np.repeat(np.arange(W, dtype=np.int64), np.diff(old_indptr))
+            dst = np.arange(len(self._post_row), dtype=np.int64) + before[word_of_old]
+            post_row[dst] = self._post_row
+            post_w[dst] = self._post_w
+        rank = np.arange(len(words), dtype=np.int64) - before[words]      # rank among the word's new postings
+        dst = old_indptr[words + 1] + before[words] + rank
+        post_row[dst] = rows
+        post_w[dst] = weights
+        self._indptr, self._post_row, self._post_w = indptr, post_row, post_w
         self._frozen = n
 
     # --- adding
@@ -345,11 +374,12 @@ class PlaceIndex:
         except sqlite3.IntegrityError:
             raise PlaceIndexError(f"{self.name}: keyframe {record.vehicle}/{record.id} is already in the index") from None
         image_id = int(cur.lastrowid)
-        self.conn.executemany("INSERT INTO place_postings (word_id, image_id, weight) VALUES (?, ?, ?)",
-                              zip(bow.words.tolist(), [image_id] * len(bow), bow.weights.tolist()))
+        if self.postings:
+            self.conn.executemany("INSERT INTO place_postings (word_id, image_id, weight) VALUES (?, ?, ?)",
+                                  zip(bow.words.tolist(), [image_id] * len(bow), bow.weights.tolist()))
         self._remember(image_id, record.vehicle, int(record.id), int(record.t_ns), bow)
         pending = len(self._bows) - self._frozen
-        if pending >= max(256, self._frozen // 4):        # amortised: rows rebuilt when a quarter is new
+        if pending >= max(64, self._frozen // 16):        # amortised: merged when a sixteenth is new
             self._rebuild()
         return image_id
 
@@ -410,6 +440,8 @@ class PlaceIndex:
               min_score: float = 0.0) -> list[Candidate]:
         """The top_n images by L1 tf-idf score, best first (ties: lower id first), leaving out
         the images in `exclude` windows or `exclude_ids`, and keeping only `vehicles` if given."""
+        if top_n <= 0:
+            return []
         s = self.scores(bow)
         keep = self._mask(exclude, exclude_ids, vehicles) & (s > min_score)
         rows = np.flatnonzero(keep)
@@ -424,6 +456,8 @@ class PlaceIndex:
     def query_sql(self, bow: BowVector, top_n: int = 10) -> list[tuple[int, float]]:
         """(image id, score) of the top_n images ranked in SQL on place_postings (the same
         score as `query`, as a server database would compute it)."""
+        if not self.postings:
+            raise PlaceIndexError(f"{self.name}: this index keeps no postings (created with postings=False)")
         self.conn.execute("CREATE TEMPORARY TABLE IF NOT EXISTS place_query (word_id INTEGER PRIMARY KEY, weight REAL)")
         self.conn.execute("DELETE FROM place_query")
         self.conn.executemany("INSERT INTO place_query (word_id, weight) VALUES (?, ?)",
@@ -480,7 +514,8 @@ def index_keyframes(keyframes: Iterable, index: PlaceIndex,
 
 
 def bench(n_images: int = 10_000, n_queries: int = 50, seed: int = 0, vocabulary: Vocabulary | None = None,
-          features_per_image: int = 1500, db: str | Path = ":memory:", sql_queries: int = 5) -> dict:
+          features_per_image: int = 1500, db: str | Path = ":memory:", sql_queries: int = 5,
+          postings: bool = True) -> dict:
     """Time adding and querying at `n_images` synthetic images (for `python -m
     groundstation.place.bench`; nothing asserts on time). Each image's words are drawn from the
     vocabulary's own document frequencies (N_w / N = exp(-idf) on the training views), so its
@@ -489,7 +524,7 @@ def bench(n_images: int = 10_000, n_queries: int = 50, seed: int = 0, vocabulary
     rng = np.random.default_rng(seed)
     p = np.exp(-voc.idf.astype(np.float64))
     p /= p.sum()
-    idx = PlaceIndex(db, voc)
+    idx = PlaceIndex(db, voc, postings=postings)
 
     class _Rec:                         # the fields add() reads
         camera, T_world_cam, cov, prev_id, R_cam_prev, gyro_dt_s, accel_body_mps2 = (
@@ -497,17 +532,21 @@ def bench(n_images: int = 10_000, n_queries: int = 50, seed: int = 0, vocabulary
         desc = np.zeros((features_per_image, 32), np.uint8)
 
     bows = []
-    t0 = time.perf_counter()
+    t_add = 0.0
     for i in range(n_images):
         bow = voc.bow(words=rng.choice(voc.n_words, size=features_per_image, p=p).astype(np.int32))
         rec = _Rec()
         rec.vehicle, rec.id, rec.t_ns = f"mav{i % 3 + 1}", i, i * 100_000_000
+        t0 = time.perf_counter()
         idx.add(rec, bow)
-        bows.append(bow)
         if (i + 1) % 1000 == 0:
             idx.commit()
+        t_add += time.perf_counter() - t0
+        bows.append(bow)
+    t0 = time.perf_counter()
     idx.commit()
-    t_add = (time.perf_counter() - t0) / n_images
+    t_add += time.perf_counter() - t0
+    t_add /= n_images
     qs = [bows[int(j)] for j in rng.integers(0, n_images, n_queries)]
     idx.query(qs[0])
     lat = []
@@ -516,11 +555,13 @@ def bench(n_images: int = 10_000, n_queries: int = 50, seed: int = 0, vocabulary
         idx.query(q, 10, exclude=[TimeWindow.around("mav1", 0, 5.0)])
         lat.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    for q in qs[:sql_queries]:
+    for q in qs[:sql_queries] if postings else ():
         idx.query_sql(q, 10)
-    t_sql = (time.perf_counter() - t0) / max(sql_queries, 1)
-    postings = int(idx.conn.execute("SELECT COUNT(*) FROM place_postings").fetchone()[0])
+    t_sql = (time.perf_counter() - t0) / max(sql_queries, 1) if postings else float("nan")
+    n_postings = int(idx.conn.execute("SELECT COUNT(*) FROM place_postings").fetchone()[0])
+    words = int(idx.conn.execute("SELECT SUM(n_words) FROM place_images").fetchone()[0])
     idx.close()
-    return dict(images=n_images, postings=postings, words_per_image=postings / n_images, add_ms=t_add * 1e3,
+    size = Path(db).stat().st_size if str(db) != ":memory:" else float("nan")
+    return dict(images=n_images, postings=n_postings, file_mb=size / 1e6, words_per_image=words / n_images, add_ms=t_add * 1e3,
                 query_ms_median=float(np.median(lat)) * 1e3, query_ms_p95=float(np.percentile(lat, 95)) * 1e3,
                 query_sql_ms=t_sql * 1e3)

@@ -10,7 +10,9 @@ accepted only if the query's features match enough of its points under one camer
    relative rotation predicts the matches): with the rotation known, two matches fix the
    translation, so a small RANSAC over pairs keeps only the matches whose bearings agree with
    it within `prior_tol_deg` and drops most outliers before the P3P stage. The accepted pose
-   must then agree with the prior within twice that.
+   must then agree with the prior within twice that. With a whole predicted pose (the
+   localiser's, once a vehicle is in the map's frame) the candidate's points are projected and
+   each query feature is matched only among those predicted near it (guided matching).
 3. P3P LO-RANSAC (PoseLib: Lambda Twist P3P, local optimisation, seeded) on the undistorted
    bearings, then a nonlinear least-squares refinement of the pose on the inliers (PoseLib's
    Levenberg-Marquardt, plain squared loss) and the inliers re-read from the refined pose.
@@ -86,17 +88,25 @@ class RelativeVerification:
 _MATCHER = cv2.BFMatcher(cv2.NORM_HAMMING)
 
 
-def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, max_hamming: int = 64) -> np.ndarray:
+def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
+                      mask: np.ndarray | None = None) -> np.ndarray:
     """(K, 2) int64 (query index, train index): nearest neighbours in Hamming distance that pass
-    the ratio test, at most one query per train descriptor (the closest; ties: lower index)."""
+    the ratio test, at most one query per train descriptor (the closest; ties: lower index).
+    `mask` (Q, T) bool: the pairs that may match (guided matching); the ratio test is then
+    among a query's allowed pairs, and a query with a single allowed pair keeps it."""
     for name, d in (("query", query), ("train", train)):
         if d.dtype != np.uint8 or d.ndim != 2 or d.shape[1] != 32:
             raise VerifyError(f"match: {name} descriptors must be (N, 32) uint8, got {d.shape} {d.dtype}")
     if len(query) == 0 or len(train) < 2:
         return np.zeros((0, 2), np.int64)
-    knn = _MATCHER.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2)
+    if mask is None:
+        knn = _MATCHER.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2)
+    else:
+        knn = _MATCHER.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2,
+                                mask=np.ascontiguousarray(mask, np.uint8))
     rows = [(m[0].queryIdx, m[0].trainIdx, m[0].distance) for m in knn
-            if len(m) == 2 and m[0].distance < ratio * m[1].distance and m[0].distance <= max_hamming]
+            if m and m[0].distance <= max_hamming and (len(m) == 1 and mask is not None
+                                                       or len(m) == 2 and m[0].distance < ratio * m[1].distance)]
     if not rows:
         return np.zeros((0, 2), np.int64)
     a = np.array(rows, np.float64)
@@ -169,20 +179,37 @@ def _refused(reason: str, n_matches: int = 0, inliers=None) -> Verification:
 
 def verify_pnp(query_px: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarray, cand_X: np.ndarray, camera,
                conf: VerifyConfig = VerifyConfig(), R_cam_world_prior: np.ndarray | None = None,
-               matches: np.ndarray | None = None) -> Verification:
+               matches: np.ndarray | None = None, T_cam_world_prior: np.ndarray | None = None,
+               search_radius_px: float = 40.0) -> Verification:
     """Verify a query (raw pixels (N, 2), descriptors (N, 32)) against a candidate's features
     (descriptors (M, 32), 3-D points (M, 3) in its world, NaN rows: no point) seen through
     `camera` (a PinholeCamera). `R_cam_world_prior`: the query camera's rotation in the
-    candidate's world if known. `matches` (K, 2): skip matching and use these."""
+    candidate's world if known. `T_cam_world_prior`: its whole pose if known (the localiser's
+    prediction): then a query feature is matched only to the points predicted within
+    `search_radius_px` (ideal pixels) of it, and its rotation serves as the rotation prior.
+    `matches` (K, 2): skip matching and use these."""
     query_px = np.asarray(query_px, np.float64).reshape(-1, 2)
     cand_X = np.asarray(cand_X, np.float64).reshape(-1, 3)
     if len(query_px) != len(query_desc) or len(cand_X) != len(cand_desc):
         raise VerifyError(f"verify: {len(query_px)} query pixels for {len(query_desc)} descriptors, "
                           f"{len(cand_X)} candidate points for {len(cand_desc)} descriptors")
     has = np.all(np.isfinite(cand_X), axis=1)
+    if T_cam_world_prior is not None:
+        T_prior = np.asarray(T_cam_world_prior, float)
+        if R_cam_world_prior is None:
+            R_cam_world_prior = T_prior[:3, :3]
+        Y = cand_X @ T_prior[:3, :3].T + T_prior[:3, 3]
+        has &= Y[:, 2] > 1e-6
     sel = np.flatnonzero(has)
     if matches is None:
-        m = match_descriptors(query_desc, cand_desc[sel], conf.ratio, conf.max_hamming)
+        mask = None
+        if T_cam_world_prior is not None:
+            f0 = float(camera.f)
+            pred = Y[sel, :2] / Y[sel, 2:3] * f0                           # ideal pixels
+            xq = camera.undistort(query_px) * f0
+            d2 = ((xq[:, None, :] - pred[None, :, :]) ** 2).sum(axis=2)
+            mask = d2 < search_radius_px ** 2
+        m = match_descriptors(query_desc, cand_desc[sel], conf.ratio, conf.max_hamming, mask)
         m[:, 1] = sel[m[:, 1]]
     else:
         m = np.asarray(matches, np.int64).reshape(-1, 2)

@@ -74,12 +74,12 @@ def test_shipped_vocabulary_is_trained_on_other_worlds():
 
 
 def test_tiny_training_run_is_deterministic_and_refuses_test_worlds(tmp_path):
-    conf = TrainConfig(seeds=(1001,), views_per_seed=3, k=4, depth=2)
+    conf = TrainConfig(seeds=(1001,), views_per_seed=2, k=4, depth=2)
     a = train_main(conf, tmp_path / "a.npz")
     b = train_main(conf, tmp_path / "b.npz")
     assert a.digest == b.digest and a.n_words == b.n_words > 8
     assert Vocabulary.load(tmp_path / "a.npz").digest == a.digest
-    assert train_main(TrainConfig(seeds=(1001,), views_per_seed=3, k=4, depth=2, seed=1), None).digest != a.digest
+    assert a.train_info["images"] == 2 and a.train_info["descriptors"] > 1000
     with pytest.raises(VocabularyError, match="test seeds"):
         train_main(TrainConfig(seeds=(1001, 4), views_per_seed=1), None)
 

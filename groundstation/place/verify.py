@@ -3,8 +3,9 @@
 A candidate from the index (a keyframe whose features have 3-D points in its world) is
 accepted only if the query's features match enough of its points under one camera pose:
 
-1. ORB matches in Hamming distance (OpenCV's brute-force matcher), Lowe's ratio test, one
-   query feature per candidate feature (the closest).
+1. ORB matches in Hamming distance (brute force, groundstation.place.hamming: four times
+   OpenCV's BFMatcher here), Lowe's ratio test, one query feature per candidate feature (the
+   closest).
 2. Optionally a known rotation of the query camera in the candidate's world (the VO's or the
    IMU's relative rotation composed with the candidate's attitude: the paper's lesson, the
    relative rotation predicts the matches): with the rotation known, two matches fix the
@@ -30,11 +31,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import poselib
 
 from common.errors import SflyError
+from groundstation.place.hamming import nearest_two
 
 
 class VerifyError(SflyError):
@@ -49,7 +50,7 @@ class VerifyConfig:
     min_inliers: int = 25
     min_inlier_ratio: float = 0.2      # inliers / matches
     min_iterations: int = 200
-    max_iterations: int = 10_000
+    max_iterations: int = 2_000        # at the lowest accepted inlier ratio (0.2) P3P needs 1,146 for 99.99 %
     seed: int = 0                      # RANSAC's Generator (PoseLib's and the prior's)
     prior_tol_deg: float = 5.0         # how far a rotation prior may be off
     prior_hypotheses: int = 500        # pairs tried for the translation under a rotation prior
@@ -85,9 +86,6 @@ class RelativeVerification:
     n_inliers: int
 
 
-_MATCHER = cv2.BFMatcher(cv2.NORM_HAMMING)
-
-
 def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, max_hamming: int = 64,
                       mask: np.ndarray | None = None) -> np.ndarray:
     """(K, 2) int64 (query index, train index): nearest neighbours in Hamming distance that pass
@@ -99,15 +97,11 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, 
             raise VerifyError(f"match: {name} descriptors must be (N, 32) uint8, got {d.shape} {d.dtype}")
     if len(query) == 0 or len(train) < 2:
         return np.zeros((0, 2), np.int64)
-    if mask is None:
-        knn = _MATCHER.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2)
-    else:
-        knn = _MATCHER.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2,
-                                mask=np.ascontiguousarray(mask, np.uint8))
-    rows = [(m[0].queryIdx, m[0].trainIdx, m[0].distance) for m in knn
-            if m and m[0].distance <= max_hamming and (len(m) == 1 and mask is not None
-                                                       or len(m) == 2 and m[0].distance < ratio * m[1].distance)]
-    if not rows:
+    arg, d1, d2 = nearest_two(query, train, mask)
+    single = mask is not None and d2 >= 1 << 30                  # the only allowed pair of a query
+    ok = (arg >= 0) & (d1 <= max_hamming) & ((d1 < ratio * d2) | single)
+    rows = np.column_stack([np.flatnonzero(ok), arg[ok], d1[ok]])
+    if len(rows) == 0:
         return np.zeros((0, 2), np.int64)
     a = np.array(rows, np.float64)
     order = np.lexsort((a[:, 0], a[:, 2], a[:, 1]))          # by train, then distance, then query

@@ -44,6 +44,7 @@ import numpy as np
 from numba import njit
 
 from common.errors import SflyError
+from groundstation.place.hamming import as_u64 as _as_u64, hamming as _hamming
 
 FORMAT = "sfly-place-vocabulary"
 FORMAT_VERSION = 1
@@ -73,24 +74,8 @@ class BowVector:
 
 
 # ---------------------------------------------------------------------------------------
-# numba kernels: 32-byte descriptors as 4 uint64
+# numba kernels (descriptors as 4 uint64: groundstation.place.hamming)
 # ---------------------------------------------------------------------------------------
-
-@njit(inline="always", cache=True)
-def _popcount(x):
-    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
-    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
-    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
-    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
-
-
-@njit(inline="always", cache=True)
-def _hamming(a, i, b, j):
-    d = 0
-    for w in range(4):
-        d += _popcount(a[i, w] ^ b[j, w])
-    return d
-
 
 @njit(cache=True)
 def _quantise(D, C, children, word, out):
@@ -158,10 +143,6 @@ def _min_dist_update(D, C, c, mind):
         d = _hamming(D, i, C, c)
         if d < mind[i]:
             mind[i] = d
-
-
-def _as_u64(desc: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(desc, np.uint8).view(np.uint64).reshape(-1, 4)
 
 
 def _check_desc(desc, what: str = "descriptors") -> np.ndarray:

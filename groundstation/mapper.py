@@ -35,6 +35,7 @@ from groundstation.mapping import bundle, closures, posegraph, scale
 log = logging.getLogger(__name__)
 
 DEFAULT_CONF = {
+    "workers": 0,                     # processes for the stereo matching (0: one per core)
     "closures": {},
     "scale": {},
     "posegraph": {},
@@ -47,8 +48,22 @@ DEFAULT_CONF = {
         "threshold": 0.5,
         "min_hits": 5,
         "free_every": 4,
+        "texture": True,
     },
 }
+
+
+def _stereo_job(job):
+    """One stereo frame's points in the left camera's frame (in a worker process)."""
+    from groundstation.mapping.stereo import stereo_rig
+    left, right, lpath, rpath = job
+    try:
+        from companion.euroc import EurocReader
+        L, R = EurocReader.load(lpath), EurocReader.load(rpath)
+        c = stereo_rig(left, right).cloud(L, R)
+    except SflyError as exc:
+        return None, str(exc)
+    return (c.points_m, c.grey), None
 
 
 @dataclass
@@ -124,8 +139,10 @@ class Mapper:
         conf = self.conf
         vs = self.vehicles
         offsets = list(np.cumsum([0] + [len(v.keyframes) for v in vs[:-1]]))
+        with self._time("stereo"):
+            self._stereo_clouds()
         with self._time("scale"):
-            scales = [self._scale(v) for v in vs]
+            scales = [self._scale(vi) for vi in range(len(vs))]
         cl = closures.to_closures(self.detector.closures, offsets, lambda vi, k: scales[vi](vs[vi].keyframes[k].t_ns))
         with self._time("pose graph"):
             m = posegraph.initial_map(vs, scales, cl, offsets)
@@ -145,14 +162,44 @@ class Mapper:
             self._dense(res)
         return res
 
-    def _scale(self, v: VehicleData) -> scale.ScaleTrack:
-        from groundstation.mapping.stereo import stereo_rig
+    def _stereo_clouds(self) -> None:
+        """Every vehicle's stereo frames matched once (in `workers` processes; the same points
+        whatever their number): self.clouds[vi] = [(t_ns, points (N, 3) left camera frame, grey)]."""
+        import os
+        jobs, where = [], []
+        for vi, v in enumerate(self.vehicles):
+            if v.stereo is None:
+                continue
+            reader = v.reader()
+            rights = dict(reader.frames(v.stereo[1].name))
+            for t, lpath in reader.frames(v.stereo[0].name):
+                if t in rights:
+                    jobs.append((v.stereo[0], v.stereo[1], lpath, rights[t]))
+                    where.append((vi, t))
+        workers = int(self.conf["workers"]) or (os.cpu_count() or 1)
+        if workers > 1 and len(jobs) > 8:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                results = list(pool.map(_stereo_job, jobs, chunksize=4))
+        else:
+            results = [_stereo_job(j) for j in jobs]
+        self.clouds = {vi: [] for vi in range(len(self.vehicles))}
+        bad = []
+        for (vi, t), (cloud, err) in zip(where, results):
+            if cloud is None:
+                bad.append(err)
+            else:
+                self.clouds[vi].append((t, *cloud))
+        if bad:
+            self.warnings.append(f"{len(bad)} stereo frames unreadable and skipped (first: {bad[0]})")
+
+    def _scale(self, vi: int) -> scale.ScaleTrack:
+        v = self.vehicles[vi]
         if v.stereo is None:
             raise MapInputError(f"{v.name}: no stereo pair (cam1 + cam2) in {v.folder}: the metric scale is unknown")
-        rig = stereo_rig(*v.stereo)
         try:
-            return scale.vehicle_scale(v, lambda left, right: rig.cloud(left, right).points_m.astype(np.float64),
-                                       self.conf["scale"])
+            return scale.vehicle_scale(v, ((t, P) for t, P, _ in self.clouds[vi]), self.conf["scale"])
         except scale.ScaleError as exc:
             raise MapInputError(str(exc)) from None
 
@@ -179,86 +226,87 @@ class Mapper:
             (folder / f"{v.name}.tum").write_text("".join(lines))
 
     # ------------------------------------------------------------------ dense
-    def stereo_frames(self, m: posegraph.SparseMap, vi: int):
-        """(t_ns, left path, right path, T_map_left) of vehicle vi's stereo frames: each frame's VO
-        pose relative to its nearest keyframe (in metres by that keyframe's scale), on the keyframe's
-        map pose."""
+    def frame_pose(self, m: posegraph.SparseMap, vi: int, t_ns: int) -> np.ndarray | None:
+        """T_map_cam0 of vehicle vi's cam0 frame at t_ns: its VO pose relative to the nearest
+        keyframe (in metres by that keyframe's scale), on the keyframe's map pose; None where the VO
+        had no pose."""
         v = m.vehicles[vi]
-        if v.stereo is None:
-            return
-        reader = v.reader()
-        left, right = v.stereo
-        T_c0_left = np.linalg.inv(v.T_body_cam0) @ np.asarray(left.T_BS, float)
-        rights = dict(reader.frames(right.name))
-        kf_t = np.array([k.t_ns for k in v.keyframes])
         ft, fT = v.frame_t_ns, v.frame_T_world_cam
-        every = int(self.conf["dense"]["stereo_every"])
-        for n, (t, lpath) in enumerate(reader.frames(left.name)):
-            if n % every or t not in rights:
-                continue
-            j = int(np.clip(np.searchsorted(ft, t), 0, len(ft) - 1))
-            if ft[j] != t or not np.all(np.isfinite(fT[j])):
-                continue
-            k = int(np.argmin(np.abs(kf_t - t)))
-            g = m.offsets[vi] + k
-            D = np.linalg.inv(v.keyframes[k].T_world_cam) @ fT[j]
-            D[:3, 3] *= m.scale_m[g]
-            yield t, lpath, rights[t], m.T_map_cam[g] @ D @ T_c0_left
+        j = int(np.clip(np.searchsorted(ft, t_ns), 0, len(ft) - 1))
+        if ft[j] != t_ns or not np.all(np.isfinite(fT[j])):
+            return None
+        kf_t = self._kf_t.setdefault(vi, np.array([k.t_ns for k in v.keyframes]))
+        k = int(np.argmin(np.abs(kf_t - t_ns)))
+        g = m.offsets[vi] + k
+        D = np.linalg.inv(v.keyframes[k].T_world_cam) @ fT[j]
+        D[:3, 3] *= m.scale_m[g]
+        return m.T_map_cam[g] @ D
 
     def _dense(self, res: MapResult) -> None:
-        from companion.euroc import EurocReader
         from groundstation.mapping import heightmap, mesh
         from groundstation.mapping.occupancy import GridSpec, OccupancyConfig, OccupancyGrid
-        from groundstation.mapping.stereo import stereo_rig, to_map
         m, dc = res.sparse, self.conf["dense"]
         if not dc["enabled"]:
             return
-        frames = [(vi, *f) for vi in range(len(m.vehicles)) if m.component[m.offsets[vi]] == m.component[0]
-                  for f in self.stereo_frames(m, vi)]
+        self._kf_t = {}
+        main = int(m.component[0])
+        frames = []                                       # (points in the map frame, origin)
+        for vi, v in enumerate(m.vehicles):
+            if int(m.component[m.offsets[vi]]) != main or v.stereo is None:
+                continue
+            T_c0_left = np.linalg.inv(v.T_body_cam0) @ np.asarray(v.stereo[0].T_BS, float)
+            for n, (t, P, _grey) in enumerate(self.clouds.get(vi, [])):
+                T0 = self.frame_pose(m, vi, t)
+                if n % int(dc["stereo_every"]) or T0 is None or not len(P):
+                    continue
+                T = T0 @ T_c0_left
+                frames.append((P @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32), T[:3, 3]))
         if not frames:
-            self.warnings.append("no stereo frames: no height map")
+            self.warnings.append("no stereo frame has a pose: no height map")
             return
-        centres = np.array([f[4][:3, 3] for f in frames])
-        ground = self._ground_down(m, frames[:: max(1, len(frames) // 12)])
+        centres = np.array([o for _, o in frames])
+        # the datum: the ground, the lowest surface each frame sees (90th percentile of its points' down)
+        ground = float(np.median([np.percentile(P[:, 2], 90) for P, _ in frames]))
         lo = centres[:, :2].min(axis=0) - dc["margin_m"]
         hi = centres[:, :2].max(axis=0) + dc["margin_m"]
         spec = GridSpec((float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1])),
                         (float(min(centres[:, 2].min(), ground - 12.0)), float(ground + 1.5)), dc["cell_m"])
         grid = OccupancyGrid(spec, OccupancyConfig(free_every=int(dc["free_every"])))
-        bad = 0
-        for vi, t, lpath, rpath, T in frames:
-            v = m.vehicles[vi]
-            try:
-                L, R = EurocReader.load(lpath), EurocReader.load(rpath)
-            except SflyError:
-                bad += 1
-                continue
-            cloud = to_map(stereo_rig(*v.stereo).cloud(L, R), T)
-            grid.insert(cloud.points_m, cloud.origin_m)
-        if bad:
-            self.warnings.append(f"{bad} stereo frames unreadable (skipped)")
-        hm = heightmap.extract_heightmap(grid, threshold=dc["threshold"], min_hits=dc["min_hits"],
-                                         datum_down_m=ground)
+        for P, o in frames:
+            grid.insert(P, o)
+        hm = heightmap.extract_heightmap(grid, threshold=dc["threshold"], min_hits=dc["min_hits"], datum_down_m=ground)
         heightmap.save_heightmap(hm, self.out)
         res.heightmap = hm
         res.mesh = mesh.heightmap_mesh(hm)
-        res.stats["dense"] = {"stereo_frames": len(frames) - bad, "grid_shape": list(spec.shape),
-                              "observed_cells": int(hm.observed.sum())}
+        res.stats["dense"] = {"stereo_frames": len(frames), "grid_shape": list(spec.shape),
+                              "observed_cells": int(hm.observed.sum()), "datum_down_m": ground}
+        if dc["texture"]:
+            self._texture(res, main)
 
-    def _ground_down(self, m, frames) -> float:
-        """The map-frame down of the ground: the median of the deepest tenth of a few frames' points
-        (the datum of the height map: the area's ground level, as the world's DEM has it)."""
+    def _texture(self, res: MapResult, main: int) -> None:
         from companion.euroc import EurocReader
-        from groundstation.mapping.stereo import stereo_rig, to_map
-        downs = []
-        for vi, t, lpath, rpath, T in frames:
-            v = m.vehicles[vi]
-            cloud = to_map(stereo_rig(*v.stereo).cloud(EurocReader.load(lpath), EurocReader.load(rpath)), T)
-            if len(cloud.points_m):
-                downs.append(np.percentile(cloud.points_m[:, 2], 90))
-        if not downs:
-            raise MapInputError("no stereo frame has points: the ground is not seen")
-        return float(np.median(downs))
+        from groundstation.mapping.texture import TextureBuilder, View, write_obj
+        m = res.sparse
+        b = TextureBuilder(res.heightmap, res.mesh)
+        bad = 0
+        for vi, v in enumerate(m.vehicles):
+            if int(m.component[m.offsets[vi]]) != main:
+                continue
+            paths = dict(v.reader().frames(v.cam0.name))
+            for g in m.indices(vi):
+                path = paths.get(m.keyframe(g).t_ns)
+                try:
+                    img = EurocReader.load(path) if path is not None else None
+                except SflyError:
+                    img = None
+                if img is None:
+                    bad += 1
+                    continue
+                b.add(View(img, v.cam0, m.T_map_cam[g]))
+        if bad:
+            self.warnings.append(f"{bad} keyframe images missing or unreadable (not used for the texture)")
+        res.texture = b.result()
+        write_obj(res.texture, self.out, "mesh")
 
 
 def map_recording(root: Path | str, out: Path | str, conf: dict | None = None, vocabulary=None) -> MapResult:

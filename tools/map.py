@@ -148,24 +148,37 @@ def write_figures(res, out: Path) -> None:
 
 
 def _texture_views(res, out: Path) -> None:
-    """Fig. 10: the textured map from above and from the side, rendered by the bridge's own ray caster
-    over the height map and its texture (a World made of them)."""
+    """Fig. 10: the textured map from above (the atlas, an orthophoto) and from the side, rendered by
+    the bridge's own ray caster over a World made of the height map and its texture."""
     import cv2
     from bridge.camera import HeightFieldRenderer
     from bridge.world import World
     hm, tex = res.heightmap, res.texture
-    h = np.nan_to_num(hm.height_m, nan=0.0).astype(np.float32)
-    grey = np.nan_to_num(tex.cell_grey if hasattr(tex, "cell_grey") else tex, nan=0).astype(np.uint8)
-    world = World(height_m=h, texture=grey, m_per_px=hm.cell_m, north0_m=hm.north0_m, east0_m=hm.east0_m)
-    top = np.flipud(grey)                                  # north up
-    cv2.imwrite(str(out / "fig10_top.png"), top)
+    atlas = tex.atlas[..., 0] if tex.atlas.ndim == 3 else tex.atlas
+    k = atlas.shape[0] // hm.shape[0]
+    cv2.imwrite(str(out / "fig10_top.png"), np.flipud(atlas))               # north up
+    h = cv2.resize(np.nan_to_num(hm.height_m, nan=0.0), (atlas.shape[1], atlas.shape[0]),
+                   interpolation=cv2.INTER_NEAREST).astype(np.float32)
+    cell = hm.cell_m / k
+    world = World(height_m=h, texture=np.where(tex.atlas_valid, atlas, 0).astype(np.uint8), m_per_px=cell,
+                  north0_m=hm.north0_m - hm.cell_m / 2 + cell / 2, east0_m=hm.east0_m - hm.cell_m / 2 + cell / 2)
     r = HeightFieldRenderer(world)
-    n_mid = hm.north0_m + hm.cell_m * (hm.shape[0] - 1) / 2
-    e_mid = hm.east0_m + hm.cell_m * (hm.shape[1] - 1) / 2
-    side = r.oblique_view(north_m=n_mid - 45.0, east_m=e_mid, up_m=25.0, yaw_deg=0.0, pitch_deg=-28.0,
-                          width_px=1200, height_px=700, hfov_deg=70.0) if hasattr(r, "oblique_view") else None
-    if side is not None:
-        cv2.imwrite(str(out / "fig10_side.png"), side)
+    ii, jj = np.nonzero(hm.observed)
+    n0, n1 = hm.north0_m + hm.cell_m * ii.min(), hm.north0_m + hm.cell_m * ii.max()
+    e0, e1 = hm.east0_m + hm.cell_m * jj.min(), hm.east0_m + hm.cell_m * jj.max()
+    W, H, f = 1200, 800, 700.0
+    span = max(n1 - n0, e1 - e0)
+    back, up = 0.75 * span, 0.45 * span               # south of the observed area, looking north and down
+    target = np.array([0.5 * (n0 + n1), 0.5 * (e0 + e1), hm.datum_down_m])
+    p = target + np.array([-back, 0.0, -up])
+    z = (target - p) / np.linalg.norm(target - p)
+    x = np.array([0.0, 1.0, 0.0])
+    R = np.column_stack([x, np.cross(z, x), z])      # camera axes in the map frame (OpenCV: x right, y down)
+    u, v = np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
+    rays = np.stack([u / f, v / f, np.ones_like(u)], axis=2)
+    rays = (rays / np.linalg.norm(rays, axis=2, keepdims=True)).astype(np.float32)
+    img, _ = r.render(R, p, rays)
+    cv2.imwrite(str(out / "fig10_side.png"), img)
 
 
 # ---------------------------------------------------------------------------------------

@@ -12,7 +12,6 @@ time (the VO's scale drifts slowly), held constant before the first and after th
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +21,7 @@ from groundstation.keyframes import VehicleData
 log = logging.getLogger(__name__)
 
 DEFAULT_CONF = {
-    "every": 2,                 # use every n-th stereo frame
+    "every": 1,                 # use every n-th stereo frame
     "window_s": 20.0,           # running median over this span
     "ray_px": 1.5,              # a stereo point within this many pixels of a VO point's ray
     "min_samples": 15,          # per frame
@@ -68,26 +67,22 @@ def frame_scale(X_c0_vo: np.ndarray, P_c0_m: np.ndarray, f_px: float, ray_px: fl
     return P[idx[ok], 2] / X[ok, 2]
 
 
-def vehicle_scale(v: VehicleData, stereo_points: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                  conf: dict | None = None) -> ScaleTrack:
-    """The vehicle's ScaleTrack from its recorded stereo frames. `stereo_points(left, right)` returns
-    metric points (N, 3) in the left camera's frame (groundstation.mapping.stereo)."""
+def vehicle_scale(v: VehicleData, clouds, conf: dict | None = None) -> ScaleTrack:
+    """The vehicle's ScaleTrack from its stereo frames' points: `clouds` yields (t_ns, points (N, 3)
+    metres in the left camera's frame), as groundstation.mapping.stereo makes them."""
     c = {**DEFAULT_CONF, **(conf or {})}
     if v.stereo is None:
         raise ScaleError(f"{v.name}: no stereo pair (cam1, cam2): the metric scale is unknown")
-    reader = v.reader()
-    left, right = v.stereo
+    left = v.stereo[0]
     T_c0_left = np.linalg.inv(v.T_body_cam0) @ np.asarray(left.T_BS, float)
-    rights = dict(reader.frames(right.name))
     kf_t = np.array([kf.t_ns for kf in v.keyframes])
     ft, fT = v.frame_t_ns, v.frame_T_world_cam
     f_px = float(np.mean(v.cam0.intrinsics[:2]))
     ts, ss = [], []
-    for n, (t, lpath) in enumerate(reader.frames(left.name)):
-        if n % int(c["every"]) or t not in rights:
+    for n, (t, P_left) in enumerate(clouds):
+        if n % int(c["every"]) or not len(P_left):
             continue
-        j = int(np.searchsorted(ft, t))
-        j = min(max(j, 0), len(ft) - 1)
+        j = int(np.clip(np.searchsorted(ft, t), 0, len(ft) - 1))
         if abs(int(ft[j]) - t) > c["max_frame_dt_ns"] or not np.all(np.isfinite(fT[j])):
             continue
         kf = v.keyframes[int(np.argmin(np.abs(kf_t - t)))]
@@ -95,12 +90,9 @@ def vehicle_scale(v: VehicleData, stereo_points: Callable[[np.ndarray, np.ndarra
             continue
         T_wc = fT[j]
         X_c0 = (kf.points_X - T_wc[:3, 3]) @ T_wc[:3, :3]
-        P_left = stereo_points(reader.load(lpath), reader.load(rights[t]))
-        if not len(P_left):
-            continue
-        P_c0 = P_left @ T_c0_left[:3, :3].T + T_c0_left[:3, 3]
         # the lever arm between cam0 and the left camera is metric, the VO points are not: the
         # stereo points are moved to cam0 exactly; the small parallax it leaves is in the median
+        P_c0 = np.asarray(P_left, float) @ T_c0_left[:3, :3].T + T_c0_left[:3, 3]
         r = frame_scale(X_c0, P_c0, f_px, c["ray_px"])
         if len(r) >= c["min_samples"]:
             ts.append(t)

@@ -208,9 +208,10 @@ class PlaceIndex:
     place tables is refused (the localiser loading a map).
 
     `postings`: whether a new index writes the inverted lists to place_postings (one row per
-    word and image: about 45 KB per image on disk and most of the time an add takes) besides the
-    bags of words in place_images, which are all that the index itself reads back. Fixed when
-    the index is created (place_meta 'postings'); without them `query_sql` is refused."""
+    word and image: about 50 KB per image on disk, against 12 KB for the rest, and most of the
+    time an add takes) besides the bags of words in place_images, which are all the index
+    itself reads back. Fixed when the index is created (place_meta 'postings'); without them
+    `query_sql` is refused."""
 
     def __init__(self, db: sqlite3.Connection | str | Path, vocabulary: Vocabulary | None = None,
                  create: bool = True, postings: bool = True):

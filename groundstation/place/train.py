@@ -8,9 +8,13 @@ positions over the 42 m x 32 m firefighter area with the real renderer and senso
 within 2 m below the camera, at a random heading and tilted up to 15 deg from nadir; extracts
 the keyframe features of each (groundstation.place.features) and trains the vocabulary tree
 (groundstation.place.vocabulary) on them. Everything is seeded: the same command gives the same
-tree and weights (the same digest; only the timings recorded in
+tree and weights (the same digest, 87ac37824ffb37af for the shipped file; only the timings in
 train_info differ). The shipped vocabulary came from the default command (its train_info holds
 the figures: images, descriptors, seconds).
+
+Time: 600 views, 923,282 descriptors, 96,969 words; rendering and extraction 122 s and the
+tree 10 s on this 2-core machine lightly shared; 422 s and 43 s in a rerun while four jobs
+shared it (the same digest). The renders are what the time goes to.
 
 A stage in hloc's manner: `CONF` is the default configuration, `main(conf, output_path)` runs it.
 """

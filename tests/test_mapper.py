@@ -156,3 +156,208 @@ def test_map_file_refusals(tmp_path):
         mapdb.open_map(tmp_path / "junk.sqlite")
     with pytest.raises(mapdb.MapFileError, match="no such map file"):
         mapdb.open_map(tmp_path / "absent.sqlite")
+
+
+# ---------------------------------------------------------------------------------------
+# the mapper on a real team recording (tests/conftest.py team_recording), with bad inputs
+# ---------------------------------------------------------------------------------------
+
+import json
+import shutil
+import subprocess
+
+from conftest import ROOT, SFLY, rerun_verify_and_list
+
+
+def _shadow(src, dst):
+    """A copy of a folder made of symbolic links (files) and real directories, so that single files
+    can be replaced in it without copying the images."""
+    for p in sorted(src.rglob("*")):
+        q = dst / p.relative_to(src)
+        if p.is_dir():
+            q.mkdir(parents=True, exist_ok=True)
+        else:
+            q.parent.mkdir(parents=True, exist_ok=True)
+            q.symlink_to(p.resolve())
+
+
+def _replace(path, data: bytes):
+    path.unlink()
+    path.write_bytes(data)
+
+
+@pytest.fixture(scope="module")
+def other_world(tmp_path_factory):
+    """One vehicle over another world (seed 9): its data never overlaps the team's."""
+    out = tmp_path_factory.mktemp("other") / "rec"
+    r = subprocess.run(SFLY + ["record", "--short", "--seed", "9", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+@pytest.fixture(scope="module")
+def team_map(team_recording, other_world, tmp_path_factory):
+    """`sfly map` over the team plus a fourth vehicle from another world, with a corrupt stereo
+    image, a corrupt keyframe image and the fourth vehicle's cam0 calibration changed."""
+    base = tmp_path_factory.mktemp("teammap")
+    data = base / "data"
+    for k in (1, 2, 3):
+        _shadow(team_recording / f"mav{k}", data / f"mav{k}")
+    _shadow(other_world, data / "mav4")
+    cam1 = sorted((data / "mav2" / "mav0" / "cam1" / "data").iterdir())[5]
+    _replace(cam1, b"\x89PNG\r\n\x1a\n but then nothing of the kind")
+    kf_t = (data / "mav1" / "mav0" / "vo0" / "keyframes.csv").read_text().splitlines()[3].split(",")[0]
+    _replace(data / "mav1" / "mav0" / "cam0" / "data" / f"{kf_t}.png", b"garbage")
+    yaml = data / "mav4" / "mav0" / "cam0" / "sensor.yaml"
+    text = yaml.read_text()
+    _replace(yaml, text.replace("458.654", "460.0").encode())
+    out = base / "map"
+    r = subprocess.run(SFLY + ["map", str(data), "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=1200)
+    return out, r
+
+
+def test_team_map_runs_and_says_what_it_skipped(team_map):
+    out, r = team_map
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    lines = r.stdout.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("map: 4 vehicles")
+    assert "merged mav1+mav2+mav3" in lines[0] and "not merged (no overlap found): mav4" in lines[0]
+    s = json.loads((out / "summary.json").read_text())
+    warn = " | ".join(s["warnings"])
+    assert "1 stereo frames unreadable" in warn
+    assert "1 keyframe images missing or unreadable" in warn
+    assert "mav4: cam0 calibration differs from mav1's" in warn
+    assert sorted(map(sorted, s["components"])) == [["mav1", "mav2", "mav3"], ["mav4"]]
+    assert s["closures"]["between"] >= 2 and s["closures"]["within"] >= 1
+    pairs = {tuple(p) for p in s["closures"]["pairs"]}
+    assert len(pairs & {("mav1", "mav2"), ("mav1", "mav3"), ("mav2", "mav3")}) >= 2
+
+
+def test_team_map_keyframes_and_scale_against_the_truth(team_map, team_recording):
+    """Every merged vehicle's keyframes (TUM, read by evo) against its ground truth, after one
+    similarity for the whole map: metric (scale near 1) and within a few centimetres."""
+    from evo.tools import file_interface
+
+    from groundstation.keyframes import load_vehicle
+    from groundstation.mapping.truth import true_body_poses, umeyama
+    out, r = team_map
+    assert r.returncode == 0
+    est, true = [], []
+    for k in (1, 2, 3):
+        traj = file_interface.read_tum_trajectory_file(str(out / "keyframes" / f"mav{k}.tum"))
+        v = load_vehicle(team_recording / f"mav{k}")
+        assert len(traj.timestamps) == len(v.keyframes)
+        t_ns = np.array([kf.t_ns for kf in v.keyframes])
+        np.testing.assert_allclose(traj.timestamps, t_ns * 1e-9, atol=1e-6)
+        est.append(traj.positions_xyz)
+        true.append(true_body_poses(v, t_ns)[:, :3, 3])
+    P, Q = np.vstack(est), np.vstack(true)
+    R, t, s = umeyama(P, Q)
+    e = np.linalg.norm(s * P @ R.T + t - Q, axis=1)
+    assert s == pytest.approx(1.0, abs=0.02)
+    assert np.sqrt(np.mean(e ** 2)) < 0.10
+    tilt = np.degrees(np.arccos(np.clip((R @ [0, 0, 1.0])[2], -1, 1)))
+    assert tilt < 1.5                                             # the map frame is gravity-aligned
+
+
+def test_team_map_height_map_against_the_dem(team_map):
+    from bridge.worldgen import firefighter_area
+    from groundstation.mapping.heightmap import load_heightmap
+    out, r = team_map
+    assert r.returncode == 0
+    hm = load_heightmap(out)
+    meta = json.loads((out / "heightmap.json").read_text())
+    assert set(meta) == {"frame", "north0_m", "east0_m", "cell_m", "datum_down_m"} and meta["frame"] == "map"
+    h = np.load(out / "heightmap.npy")
+    assert h.dtype == np.float32 and np.isnan(h).any() and np.isfinite(h).any()
+    # the map frame's origin is mav1's first keyframe: compare in the world via the keyframes' alignment
+    from evo.tools import file_interface
+
+    from groundstation.keyframes import load_vehicle
+    from groundstation.mapping.truth import true_body_poses, umeyama
+    P, Q = [], []
+    for k in (1, 2, 3):
+        traj = file_interface.read_tum_trajectory_file(str(out / "keyframes" / f"mav{k}.tum"))
+        v = load_vehicle(out.parent / "data" / f"mav{k}")
+        P.append(traj.positions_xyz)
+        Q.append(true_body_poses(v, np.array([kf.t_ns for kf in v.keyframes]))[:, :3, 3])
+    R, t, s = umeyama(np.vstack(P), np.vstack(Q))
+    world = firefighter_area(1)
+    ii, jj = np.nonzero(hm.observed)
+    M = np.column_stack([hm.north0_m + hm.cell_m * ii, hm.east0_m + hm.cell_m * jj,
+                         hm.datum_down_m - hm.height_m[ii, jj].astype(float)])
+    W = s * M @ R.T + t
+    err = -W[:, 2] - world.height_at(W[:, 0], W[:, 1])
+    assert len(err) * hm.cell_m ** 2 > 150.0                          # the apron around the pads, at least
+    assert np.median(np.abs(err)) < 0.05 and np.percentile(np.abs(err), 90) < 0.25
+
+
+def test_team_map_files_are_readable(team_map):
+    import trimesh
+
+    from groundstation import mapdb
+    out, r = team_map
+    assert r.returncode == 0
+    con = mapdb.open_map(out / "map.sqlite")
+    n_kf = con.execute("SELECT COUNT(*) FROM keyframes").fetchone()[0]
+    n_lm = con.execute("SELECT COUNT(*) FROM landmarks").fetchone()[0]
+    n_between = con.execute("SELECT COUNT(*) FROM loop_closures WHERE kind = 'between'").fetchone()[0]
+    n_place = con.execute("SELECT COUNT(*) FROM place_images").fetchone()[0]
+    assert n_kf > 50 and n_lm > 1000 and n_between >= 2 and n_place == n_kf
+    kp, desc, lids = mapdb.read_keyframe_features(con, 1)
+    assert len(kp) == len(desc) == len(lids) and (lids > 0).any()
+    mesh = trimesh.load(out / "mesh.obj", force="mesh")
+    assert len(mesh.faces) > 10_000
+    for name in ("fig17_posegraphs.png", "fig18_merged.png", "fig19_heightmap.png", "fig10_top.png",
+                 "fig10_side.png", "heightmap.png", "mesh.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    listing = rerun_verify_and_list(out / "map.rrd")
+    assert "map/mesh" in listing and "map/landmarks" in listing
+
+
+def test_a_folder_that_is_not_euroc_is_one_line(tmp_path):
+    (tmp_path / "empty").mkdir()
+    r = subprocess.run(SFLY + ["map", str(tmp_path / "empty"), "--out", str(tmp_path / "m")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines() == [f"sfly map: error: {tmp_path / 'empty'}: not a EuRoC folder "
+                                              "(no mav0/, and no vehicle folders mav*/mav0 in it)"]
+
+
+def test_a_corrupt_keyframe_file_is_one_line(team_recording, tmp_path):
+    data = tmp_path / "data"
+    _shadow(team_recording / "mav1", data / "mav1")
+    kf = sorted((data / "mav1" / "mav0" / "vo0" / "keyframes").iterdir())[2]
+    _replace(kf, b"PK\x03\x04 truncated")
+    r = subprocess.run(SFLY + ["map", str(data), "--out", str(tmp_path / "m")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("sfly map: error: mav1: ") and kf.name in line and "not a keyframe record" in line
+
+
+def test_keyframes_streamed_one_at_a_time_give_the_offline_closures(team_recording, tmp_path):
+    """The mission streams keyframes as they arrive: the same stage, fed one record at a time and
+    interleaved across vehicles, finds the same closures as the offline batch."""
+    import dataclasses
+
+    from groundstation.keyframes import find_vehicles, load_vehicle
+    from groundstation.mapper import Mapper
+    from groundstation.mapping.closures import arrival_order
+    full = [load_vehicle(f) for f in find_vehicles(team_recording)]
+    offline = Mapper(tmp_path / "a")
+    for v in full:
+        offline.add_vehicle(v)
+    offline.index_stored()
+    live = Mapper(tmp_path / "b")
+    for v in full:
+        live.add_vehicle(dataclasses.replace(v, keyframes=[], dropped={}))
+    for vi, k in arrival_order(full):
+        assert live.add_keyframes(vi, iter([full[vi].keyframes[k]])) == 1
+    # a repeated record is a counted drop, not a second keyframe
+    assert live.add_keyframes(0, iter([full[0].keyframes[0]])) == 0 and live.vehicles[0].dropped == {"out of order": 1}
+    key = lambda cs: [(c.ref, c.query, c.inliers) for c in cs]
+    assert key(live.detector.closures) == key(offline.detector.closures) and len(offline.detector.closures) > 3

@@ -10,9 +10,9 @@ vehicles' maps share points where their paths cross.
 
 Besides the reprojection factors (Huber-robust, ideal normalised coordinates), the problem
 keeps the VO's odometry between consecutive keyframes as a loose prior (it holds the metric
-scale that the stereo gave, which a monocular bundle adjustment leaves free), the IMU's
-gravity on each keyframe, and each component's first keyframe fixed (the gauge). Two rounds:
-observations further than `outlier_px` from their projection after the first are dropped.
+scale that the stereo gave, which a monocular bundle adjustment leaves free) and each
+component's first keyframe fixed (the gauge); it is levelled afterwards (posegraph.level). Two
+rounds: observations further than `outlier_px` from their projection after the first are dropped.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from companion.vo.features import PinholeCamera
-from groundstation.mapping.posegraph import SparseMap, _matrix, _pose3, add_gauge, add_gravity, level, odometry_edges
+from groundstation.mapping.posegraph import SparseMap, _matrix, _pose3, add_gauge, level, odometry_edges
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,6 @@ DEFAULT_CONF = {
     "odo_rot_sigma_rad": 0.002,           # the VO's rotations are the gyro's between keyframes
     "odo_trans_sigma_m": 0.05,
     "odo_trans_rel": 0.05,
-    "gravity_sigma_rad": 0.2,              # loose: a keyframe's specific force carries its acceleration
     "max_iterations": 15,
     "rounds": 2,
 }
@@ -144,7 +143,6 @@ def bundle_adjust(m: SparseMap, conf: dict | None = None) -> dict:
             ts = c["odo_trans_sigma_m"] + c["odo_trans_rel"] * float(np.linalg.norm(rel[:3, 3]))
             model = gtsam.noiseModel.Diagonal.Sigmas(np.array([c["odo_rot_sigma_rad"]] * 3 + [ts] * 3))
             graph.add(gtsam.BetweenFactorPose3(X(ga), X(gb), _pose3(rel), model))
-        add_gravity(graph, m, c["gravity_sigma_rad"])
         add_gauge(graph, m)
         n_obs = 0
         for lm, ob in obs_of.items():

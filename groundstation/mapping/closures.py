@@ -12,7 +12,10 @@ Checks before a candidate is a closure:
   matches (the paper's lesson: the IMU-aided relative rotation predicts the matches and
   removes most outliers), and the pose must agree with it;
 - between vehicles, only gravity is shared: the verified relative rotation must take the
-  query's IMU down direction onto the reference's within `gravity_tol_deg`;
+  query camera's down onto the reference camera's within `gravity_tol_deg`, each camera's down
+  being its VO attitude applied to its vehicle's gravity so far (the time integral of the
+  specific force over its keyframes up to now, in its VO world: one keyframe's reading leans
+  with the vehicle, it is the thrust's direction);
 - the relative translation must be shorter than `max_distance_ratio` x the scene depth
   (a camera that sees the same ground is above it).
 """
@@ -26,7 +29,7 @@ import numpy as np
 
 from companion.vo.features import PinholeCamera
 from groundstation.keyframes import VehicleData
-from groundstation.mapping.posegraph import Closure, down_in_cam
+from groundstation.mapping.posegraph import Closure
 from groundstation.place.index import PlaceIndex, TimeWindow
 from groundstation.place.verify import VerifyConfig, verify_pnp
 
@@ -34,9 +37,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CONF = {
     "top_n": 6,
-    "recent_s": 20.0,
+    "recent_s": 8.0,
     "min_score": 0.01,
-    "gravity_tol_deg": 6.0,
+    "gravity_tol_deg": 5.0,
     "max_distance_ratio": 1.5,
     "verify": VerifyConfig(min_inliers=30, min_inlier_ratio=0.3, reproj_px=2.0),
 }
@@ -73,19 +76,38 @@ class ClosureDetector:
         self.vehicles: list[VehicleData] = []
         self.cameras: list[PinholeCamera] = []
         self._where: dict[int, tuple[int, int]] = {}      # image id -> (vehicle, keyframe index)
+        self._force: list[np.ndarray] = []                # per vehicle: time integral of the specific force, VO world
+        self._last_t: list[int | None] = []
         self.closures: list[RawClosure] = []
         self.stats = ClosureStats()
 
     def add_vehicle(self, v: VehicleData) -> int:
         self.vehicles.append(v)
         self.cameras.append(PinholeCamera.from_info(v.cam0))
+        self._force.append(np.zeros(3))
+        self._last_t.append(None)
         return len(self.vehicles) - 1
+
+    def _integrate_force(self, vi: int, kf) -> None:
+        if kf.accel_body_mps2 is None:
+            return
+        last = self._last_t[vi]
+        dt = 0.0 if last is None else min(2.0, (kf.t_ns - last) * 1e-9)
+        self._last_t[vi] = kf.t_ns
+        R_cb = self.vehicles[vi].T_body_cam0[:3, :3].T
+        self._force[vi] += max(dt, 1e-3) * (kf.T_world_cam[:3, :3] @ (R_cb @ kf.accel_body_mps2))
+
+    def down_in_cam(self, vi: int, kf) -> np.ndarray | None:
+        f = self._force[vi]
+        n = float(np.linalg.norm(f))
+        return None if n == 0 else -(kf.T_world_cam[:3, :3].T @ f) / n
 
     def add(self, vi: int, k: int) -> list[RawClosure]:
         """Keyframe k of vehicle vi: its closures with the keyframes indexed before it; then index it."""
         c = self.conf
         v = self.vehicles[vi]
         kf = v.keyframes[k]
+        self._integrate_force(vi, kf)
         bow = self.index.vocabulary.bow(kf.desc)
         found = []
         if len(self.index):
@@ -115,7 +137,7 @@ class ClosureDetector:
             self.stats.refuse(res.reason)
             return None
         T_ref_query = np.linalg.inv(r.T_world_cam) @ np.linalg.inv(res.T_cam_world)
-        d_r, d_q = down_in_cam(self.vehicles[rv], r), down_in_cam(self.vehicles[vi], q)
+        d_r, d_q = self.down_in_cam(rv, r), self.down_in_cam(vi, q)
         if d_r is not None and d_q is not None:
             ang = math.degrees(math.acos(np.clip(np.dot(d_r, T_ref_query[:3, :3] @ d_q), -1.0, 1.0)))
             if ang > c["gravity_tol_deg"]:

@@ -17,8 +17,9 @@ Nodes are T_map_cam0 (Pose3) per keyframe; edges:
 - odometry between consecutive keyframes of a vehicle: the VO's relative pose, translation in
   metres by the vehicle's scale at that time;
 - loop closures (within and between vehicles), Huber-robust;
-- gravity: each keyframe's tilt from its IMU specific force (AttitudeFactorPose3), loose;
-  after the optimisation each component is levelled as a whole by the mean of them (`level`).
+and after the optimisation each component is levelled as a whole by gravity (`level`): not a
+factor per keyframe, since one keyframe's specific force leans with the vehicle (it is the
+thrust's direction), and only its integral over the flight is gravity's.
 """
 from __future__ import annotations
 
@@ -40,7 +41,6 @@ DEFAULT_CONF = {
     "odo_trans_rel": 0.03,
     "loop_rot_sigma_rad": math.radians(1.0),
     "loop_trans_sigma_m": 0.05,
-    "gravity_sigma_rad": 0.2,              # loose: a keyframe's specific force carries its acceleration
     "max_iterations": 100,
 }
 
@@ -97,16 +97,39 @@ class SparseMap:
 # gravity and the initial frame
 # ---------------------------------------------------------------------------------------
 
-def up_in_vo(v: VehicleData) -> np.ndarray:
-    """Unit vector 'up' in the vehicle's VO world: the mean over its keyframes of the IMU's specific
-    force (which points up at rest and on average in flight), rotated into the VO world."""
+def time_weights(t_ns: np.ndarray) -> np.ndarray:
+    """Each keyframe's share of the flight's time: the span since the previous keyframe (the first
+    gets its successor's), at most 2 s."""
+    t = np.asarray(t_ns, np.int64)
+    if len(t) < 2:
+        return np.ones(len(t))
+    dt = np.diff(t) * 1e-9
+    return np.clip(np.concatenate([[dt[0]], dt]), 0.0, 2.0)
+
+
+def up_from_force(R_frame_cam: np.ndarray, v: VehicleData, upto: int | None = None) -> np.ndarray | None:
+    """Unit 'up' in a frame, given the keyframes' camera attitudes in it (N, 3, 3): the time integral
+    of the IMU's specific force rotated into the frame, over the keyframes (before `upto`). A
+    multirotor's accelerometer reads its thrust, along its own z axis, so one keyframe's reading
+    leans with the vehicle; over a flight the vehicle's accelerations integrate to the change of its
+    velocity, small against gravity's 9.8 m/s^2 x the time, and what is left is gravity."""
+    kfs = v.keyframes[:upto]
     R_cb = v.T_body_cam0[:3, :3].T
-    acc = [kf.T_world_cam[:3, :3] @ (R_cb @ kf.accel_body_mps2) for kf in v.keyframes
-           if kf.accel_body_mps2 is not None]
+    w = time_weights(np.array([k.t_ns for k in kfs]))
+    acc = [wk * (R @ (R_cb @ k.accel_body_mps2)) for wk, R, k in zip(w, R_frame_cam, kfs)
+           if k.accel_body_mps2 is not None]
     if not acc:
-        raise ValueError(f"{v.name}: keyframes carry no specific force: gravity unknown")
+        return None
     u = np.sum(acc, axis=0)
     return u / np.linalg.norm(u)
+
+
+def up_in_vo(v: VehicleData) -> np.ndarray:
+    """Unit vector 'up' in the vehicle's VO world (up_from_force over all its keyframes)."""
+    u = up_from_force(np.array([k.T_world_cam[:3, :3] for k in v.keyframes]), v)
+    if u is None:
+        raise ValueError(f"{v.name}: keyframes carry no specific force: gravity unknown")
+    return u
 
 
 def gravity_rotation(up_vo: np.ndarray, forward_vo: np.ndarray) -> np.ndarray:
@@ -204,32 +227,22 @@ def odometry_edges(m: SparseMap):
             yield ga, gb, rel
 
 
-def down_in_cam(v: VehicleData, kf) -> np.ndarray | None:
-    if kf.accel_body_mps2 is None or not np.linalg.norm(kf.accel_body_mps2) > 0:
-        return None
-    d_body = -kf.accel_body_mps2 / np.linalg.norm(kf.accel_body_mps2)
-    return v.T_body_cam0[:3, :3].T @ d_body
-
-
 def level(m: SparseMap) -> dict:
-    """Turn each component of the map about its first keyframe so that the IMU's specific force,
-    averaged over the component's keyframes (in their map attitudes), points up (-z): an
-    optimisation holds the first keyframe's pose as the gauge, and the rest of the map may lean
-    on it by the small tilt errors of that one keyframe's attitude; the average over all of them is
-    what gravity says. Landmarks are turned with it. Returns the tilt removed per component (deg)."""
+    """Turn each component of the map about its first keyframe so that gravity (up_from_force over all
+    its vehicles' keyframes, in their map attitudes) points up (-z): an optimisation holds the first
+    keyframe's pose as the gauge, and the rest of the map may lean on it by that one keyframe's
+    attitude error. Landmarks are turned with it. Returns the tilt removed per component (deg)."""
     out = {}
     for comp in sorted({int(c) for c in m.component}):
-        acc = []
+        ups = []
         for vi, v in enumerate(m.vehicles):
-            if int(m.component[m.offsets[vi]]) != comp:
-                continue
-            R_cb = v.T_body_cam0[:3, :3].T
-            for g, kf in zip(m.indices(vi), v.keyframes):
-                if kf.accel_body_mps2 is not None:
-                    acc.append(m.T_map_cam[g][:3, :3] @ (R_cb @ kf.accel_body_mps2))
-        if not acc:
+            if int(m.component[m.offsets[vi]]) == comp:
+                u = up_from_force(m.T_map_cam[list(m.indices(vi))][:, :3, :3], v)
+                if u is not None:
+                    ups.append(u * float(np.sum(time_weights(np.array([k.t_ns for k in v.keyframes])))))
+        if not ups:
             continue
-        up = np.sum(acc, axis=0)
+        up = np.sum(ups, axis=0)
         up /= np.linalg.norm(up)
         target = np.array([0.0, 0.0, -1.0])
         axis = np.cross(up, target)
@@ -250,19 +263,6 @@ def level(m: SparseMap) -> dict:
                 if int(m.component[m.landmark_obs[key][0][0]]) == comp:
                     m.landmarks[key] = R @ (P - o) + o
     return out
-
-
-def add_gravity(graph, m: SparseMap, sigma_rad: float) -> int:
-    model = gtsam.noiseModel.Isotropic.Sigma(2, sigma_rad)
-    n = 0
-    for vi, v in enumerate(m.vehicles):
-        for k, kf in enumerate(v.keyframes):
-            d = down_in_cam(v, kf)
-            if d is not None:
-                graph.add(gtsam.AttitudeFactorPose3(X(m.offsets[vi] + k), gtsam.Unit3(0.0, 0.0, 1.0), model,
-                                                    gtsam.Unit3(d)))
-                n += 1
-    return n
 
 
 def add_gauge(graph, m: SparseMap) -> None:
@@ -302,7 +302,6 @@ def optimise_pose_graph(m: SparseMap, conf: dict | None = None) -> dict:
             continue
         graph.add(gtsam.BetweenFactorPose3(X(cl.ref), X(cl.query), _pose3(cl.T_ref_query), loop_model))
         n_loop += 1
-    n_grav = add_gravity(graph, m, c["gravity_sigma_rad"])
     add_gauge(graph, m)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(c["max_iterations"]))
@@ -312,5 +311,5 @@ def optimise_pose_graph(m: SparseMap, conf: dict | None = None) -> dict:
     for g in range(m.n):
         m.T_map_cam[g] = _matrix(result.atPose3(X(g)))
     tilt = level(m)
-    return {"odometry_edges": n_odo, "loop_edges": n_loop, "gravity_factors": n_grav,
+    return {"odometry_edges": n_odo, "loop_edges": n_loop,
             "error_before": float(before), "error_after": float(after), "levelled_deg": tilt}

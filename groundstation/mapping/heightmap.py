@@ -283,8 +283,7 @@ def save_heightmap_png(hm: HeightMap, path: str | Path, title: str | None = None
     w = 7.0
     fig = Figure(figsize=(w, max(3.0, w * rows / max(cols, 1) * 0.9)))
     ax = fig.subplots()
-    cmap = matplotlib.colormaps["terrain"].copy()
-    cmap.set_bad("white")
+    cmap = matplotlib.colormaps["terrain"].with_extremes(bad="white")
     obs = hm.height_m[np.isfinite(hm.height_m)]
     vmin, vmax = (float(np.percentile(obs, 0.5)), float(np.percentile(obs, 99.5))) if obs.size else (0.0, 1.0)
     im = ax.imshow(np.ma.masked_invalid(hm.height_m), origin="lower", extent=extent, cmap=cmap,

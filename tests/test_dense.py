@@ -241,8 +241,8 @@ def test_height_map_of_a_box_on_a_plane(box_grid):
     assert np.nanmax(h) < BOX_H + 0.05
     i, j = hm.cell_of(2.55, 2.55)
     assert abs(h[i, j]) < 0.03
-    # the threshold does that: with one hit enough, the sparse cluster is a surface at 4 m
-    loose = extract_heightmap(box_grid, datum_down_m=0.0, min_hits=1, min_share=0.0)
+    # the thresholds do that: with one hit enough, the sparse cluster is a surface at 4 m
+    loose = extract_heightmap(box_grid, datum_down_m=0.0, min_hits=1, min_share=0.0, min_hits_rel=0.0)
     i, j = loose.cell_of(11.55, 11.55)
     assert loose.height_m[i, j] == pytest.approx(4.0, abs=0.06)
 

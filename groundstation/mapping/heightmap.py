@@ -1,13 +1,27 @@
-"""The terrain map: per north/east column of the occupancy grid, the height of its top surface.
+"""The terrain map: per north/east column of the occupancy grid, the height of the surface
+at the column's centre.
 
 Rule (paper: "a terrain map is extracted from the 3-D occupancy map by thresholding the
-occupancy value in each cell"). A cell is occupied when its occupancy probability is above
-`threshold` (0.5) and it holds at least `min_hits` points (a few outliers never make a
-surface); a column's surface is its highest occupied cell. Its height is sub-cell: the mean
-down coordinate of the points in that cell and the `window_cells` cells above and below it
-(the stereo noise spreads one surface over neighbouring layers; the layer above the top
-occupied one holds its upper tail, which failed the threshold alone). A column without an
-occupied cell is NaN (unobserved).
+occupancy value in each cell"), per column of cells, from the top down:
+- a cell is occupied when its occupancy probability is above `threshold` (0.5) and it holds
+  at least `min_hits` points, at least `min_hits_rel` times the median over the grid's
+  columns of a column's fullest cell (the same confidence wherever the flight was dense or
+  sparse) and at least `min_share` of its own column's fullest cell (the tails of a surface's
+  noise and sparse outliers never make a surface);
+- each occupied cell not yet used starts a surface: its peak is the fullest of it and the
+  `peak_cells` cells below, and its height (sub-cell) is the mean down of the points within
+  `window_cells` cells of the peak; the search goes on below that window;
+- `rule="highest"`: the column reads its highest surface (what an occupancy map's DEM
+  usually is; it fattens every structure by the lateral scatter of its edge's points);
+- `rule="centre"` (default): the surface at the column's centre. Among the surfaces with at
+  least `surface_share` of the best one's points, the highest whose points' mean north/east
+  position lies within `slack` cells of the nearest one's to the cell centre. For a column
+  astride a step (a roof edge) with the roof over a share a of its footprint, the roof's
+  points lie (1 - a) / 2 of a cell from the centre and the ground's a / 2, so the nearer one
+  is the one over the centre. If even that one is more than `cover` cells off centre (no
+  surface covers the centre), the column is NaN: undecided, as an unobserved one.
+Walls do not make surfaces: the stereo stage drops points on surfaces steeper than 50 deg.
+A column without a surface is NaN (unobserved, or undecided at a step).
 
 Heights are UP, in metres: h = datum_down_m - down. The datum (the map-frame down
 coordinate of height 0) is the caller's (`datum_down_m=`: the mapper knows where its
@@ -165,8 +179,8 @@ def _surfaces(lo, hits, dsum, nsum, esum, l_thr, min_hits, min_share, peak_cells
 
 def column_surfaces(grid: OccupancyGrid, threshold: float = 0.5, min_hits: int = 5,
                     min_share: float = 0.2, peak_cells: int = 2, window_cells: int = 1,
-                    rule: str = "centre", surface_share: float = 0.25, slack: float = 0.1,
-                    cover: float | None = 0.3) -> np.ndarray:
+                    rule: str = "centre", surface_share: float = 0.5, slack: float = 0.05,
+                    cover: float | None = 0.25, min_hits_rel: float = 0.25) -> np.ndarray:
     """Per column the map-frame down coordinate of its surface (float64, NaN where there is
     none); the rule is the module docstring's."""
     if not 0.0 < threshold < 1.0:
@@ -175,6 +189,11 @@ def column_surfaces(grid: OccupancyGrid, threshold: float = 0.5, min_hits: int =
         raise HeightMapError(f"height map: rule {rule!r} is not 'centre' or 'highest'")
     out = np.empty(grid.hits.shape[:2], np.float64)
     cell = grid.spec.cell_m
+    if min_hits_rel > 0:
+        top = grid.hits.max(axis=2)
+        seen = top[top > 0]
+        if seen.size:
+            min_hits = max(min_hits, int(math.ceil(min_hits_rel * float(np.median(seen)))))
     _surfaces(grid.log_odds, grid.hits, grid.down_sum_m, grid.north_sum_m, grid.east_sum_m,
               math.log(threshold / (1.0 - threshold)), int(min_hits), float(min_share), int(peak_cells),
               int(window_cells), -1.0 if cover is None else float(cover) * cell, float(surface_share),
@@ -198,15 +217,16 @@ def ground_datum(surface_down_m: np.ndarray, cell_m: float) -> float:
 
 def extract_heightmap(grid: OccupancyGrid, *, threshold: float = 0.5, min_hits: int = 5,
                       min_share: float = 0.2, peak_cells: int = 2, window_cells: int = 1,
-                      rule: str = "centre", surface_share: float = 0.25, slack: float = 0.1,
-                      cover: float | None = 0.3, datum_down_m: float | None = None) -> HeightMap:
+                      rule: str = "centre", surface_share: float = 0.5, slack: float = 0.05,
+                      cover: float | None = 0.25, min_hits_rel: float = 0.25,
+                      datum_down_m: float | None = None) -> HeightMap:
     """The height map of a grid: cells are its columns (cell [0, 0] centred half a cell
     inside the grid's north/east corner), heights up from the datum (given, or the ground's)."""
     if min_hits < 1 or window_cells < 0:
         raise HeightMapError(f"height map: min_hits = {min_hits} must be >= 1 and window_cells = "
                              f"{window_cells} >= 0")
     down = column_surfaces(grid, threshold, min_hits, min_share, peak_cells, window_cells, rule,
-                           surface_share, slack, cover)
+                           surface_share, slack, cover, min_hits_rel)
     cell = grid.spec.cell_m
     datum = ground_datum(down, cell) if datum_down_m is None else float(datum_down_m)
     o = grid.spec.origin_m

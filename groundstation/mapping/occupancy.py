@@ -6,22 +6,28 @@ north0 + i * cell .. north0 + (i + 1) * cell (likewise east with j, down with k)
 is the highest layer. Arrays are C-ordered (north, east, down): a column is contiguous.
 
 Per cell: the log-odds of occupancy (float32), the number of points that fell in it (hits,
-uint32) and the sum of their down offsets from the cell's top face (float32; the height
-map takes sub-cell heights from it). Updates are OctoMap's (Hornung et al. 2013, defaults
-p_hit 0.7, p_miss 0.4, clamped to 0.12..0.97): each point adds logit(p_hit) to its cell,
-and each ray from the optical centre to a point adds logit(p_miss) to every cell it
-crosses before the point's own cell (a 3-D DDA, Amanatides & Woo 1987, clipped to the
-box), every update clamped. Per frame the free-space rays go first, then the hits, so a
-cell that a frame both sees through and hits ends it as hit (OctoMap's order). Unlike
-OctoMap every point and every ray counts, not one update per cell and frame: the evidence
-in a cell is then the ratio of rays that ended in it to rays that went through, which is
-what separates a surface from the noise above it when every frame puts many points in a cell.
+uint32), and the sums of their offsets from the cell's top face (down) and centre (north,
+east), float32: the height map takes sub-cell heights and each surface's position within
+its column from them. 20 bytes a cell: the 46 x 36 x 13 m box of the benchmark at 0.1 m is
+21.5 M cells, 430 MB. Updates are OctoMap's (Hornung et al. 2013, defaults p_hit 0.7,
+p_miss 0.4, clamped to 0.12..0.97): each point adds logit(p_hit) to its cell, and each ray
+from the optical centre to a point adds logit(p_miss) to every cell it crosses (a 3-D DDA,
+Amanatides & Woo 1987, clipped to the box) before the point's own cell and short of the
+point by `free_stop_m + free_stop_per_m2 * range^2` (0.1 m + 0.002 m / m^2: 0.23 m at 8 m;
+a stereo point's depth error grows with the square of its range, and a ray carving up to
+the surface would erode it wherever the noise puts other points of it behind the surface),
+every update clamped. Per frame the free-space rays go first, then the hits, so a cell that
+a frame both sees through and hits ends it as hit (OctoMap's order). Unlike OctoMap every
+point and every ray counts, not one update per cell and frame: the evidence in a cell is the
+ratio of rays that ended in it to rays that went through, which is what separates a surface
+from the noise above it when every frame puts many points in a cell.
 
 Cost. Hits are cheap; the rays are most of it (a ray crosses about range / cell cells).
-`free_every` = k traces one ray in k (points in the order given) and weights its misses
-by k, so the free-space evidence keeps its expected size at 1/k of the cost. On one core
-about 20-25 ns per traced ray cell: 40,000 rays of 8 m at 0.1 m cost about 70 ms per frame
-with every ray traced, about 10 ms with one in eight (tools/bench/dense.py measures it).
+`free_every` = k (default 4) traces one ray in k (points in the order given, i.e. a regular
+subsample of the image grid) and weights its misses by k, so the free-space evidence keeps
+its expected size at 1/k of the cost. Measured on one core (tools/bench/dense.py): 30,000
+points of 4-12 m ranges at 0.1 m, about 8 ms per frame with one ray in 4 traced (about 44 ms
+with every one): 2,000 frames in about 16 s.
 
 Why not OctoMap (octomap-python) or Open3D: OctoMap keeps only the log-odds per node, not
 the hit counts and sub-cell heights the height map needs, and inserts a scan of 40,000

@@ -11,26 +11,42 @@ configuration). The left camera must be the one whose rectified image sees a poi
 right (the right camera lies along +x of the left one); a vertical or reversed pair is
 rejected with a one-line error.
 
-Matching: `cv2.StereoSGBM` (5-path semi-global matching on Birchfield-Tomasi costs of the
-x-gradient images) with its uniqueness test, its left-right consistency check
-(disp12MaxDiff) and its speckle filter, then a sub-pixel refinement of our own (below),
-then the disparities are turned into points with the rectified intrinsics:
-Z = f b / d, X = (u - cx) Z / f, Y = (v - cy) Z / f in the rectified left frame, rotated back
-into the left camera's own frame (R1 of stereoRectify maps left-camera coordinates into
-the rectified ones). Points are kept on a regular pixel grid (`stride_px`, default 3: at most
-one point per 3 x 3 pixels, 40,000 per 752 x 480 frame) and between `min_depth_m` and
-`max_depth_m`.
+Matching: `cv2.StereoSGBM` (3-way semi-global matching on Birchfield-Tomasi costs of the
+x-gradient images; the 5-path mode gives the same accuracy here at 1.5 times the cost) with
+its uniqueness test, its left-right consistency check (disp12MaxDiff) and its speckle
+filter; then a sub-pixel refinement of our own (below); then every disparity within
+`edge_margin_px` of a jump (a range above `edge_jump_px` in the window: a depth
+discontinuity, where block matching fattens the nearer surface) or of a hole is dropped.
+Disparities become points with the rectified intrinsics: Z = f b / d, X = (u - cx) Z / f,
+Y = (v - cy) Z / f in the rectified left frame, rotated back into the left camera's own frame
+(R1 of stereoRectify maps left-camera coordinates into the rectified ones). Points are kept
+on a regular pixel grid (`stride_px`, default 3: at most one point per 3 x 3 pixels, about
+30,000 of a 752 x 480 frame's 40,000 grid pixels survive) between `min_depth_m` and
+`max_depth_m`, each with its grey value and its surface normal (from the gradient of the
+smoothed disparity, `normals`). In the map frame (`to_map`, `StereoRig.points`) points on
+surfaces steeper than `max_slope_deg` (50) are dropped: walls seen from above put points in
+every layer of the columns along them, which a height map can only misread.
 
-Sub-pixel refinement. SGBM's disparities are quarter... sixteenth-pixel numbers from a
-parabola through the matching costs of the best integer disparity and its neighbours; on
-noisy, finely textured images that parabola pulls the results towards integers ("pixel
-locking", about 0.1 px peak to peak), which at 12 m and a 0.3 m baseline is 15 cm of depth.
-`refine_iterations` Lucas-Kanade steps along the epipolar line remove it: with the right
-image warped by the current disparity, the disparity update that best explains the
-difference to the left image over a `refine_window_px` square (Gauss-Newton on the sum of
-squared differences, the window's disparity taken constant) is added, at most
-`refine_max_step_px` per step; a pixel whose refinement moves it by more than a pixel in
-all is dropped as a mismatch.
+Sub-pixel refinement. SGBM's disparities are sixteenth-pixel numbers from a parabola through
+the aggregated costs of the best integer disparity and its neighbours; on these images the
+semi-global smoothing makes that parabola so narrow that most disparities sit within 0.1 px
+of an integer ("pixel locking": measured, a median error of +0.19 px on level ground, 20 cm
+of depth at 12 m). `refine_iterations` (3) Lucas-Kanade steps along the epipolar line
+remove it: the right image is warped by the current disparity field smoothed over the
+window (so each window sees one smooth warp; warping by the raw per-pixel field made the
+iterations diverge), and the update that best explains the difference to the left image
+over a Gaussian window (`refine_window_px` 11, Gauss-Newton on the sum of squared
+differences) is added, at most `refine_max_step_px` per step; a disparity moved by more than
+`refine_max_change_px` from SGBM's is dropped as a mismatch. Measured on rendered 752 x 480
+frames over the firefighter area: the median error of level ground goes from +0.19 px to
+-0.02 px and its median absolute error from 0.19 to 0.09 px at 12 m, 0.20 to 0.06 px at 6 m
+(about 0.1 % of the depth at 6 m). What limits it is the renderer, which samples the
+orthophoto at one point per pixel: from 8 m up a pixel spans more than a 2 cm texel, so the
+two views alias the texture's finest octaves differently.
+
+The stage's one call is `StereoRig.points(left_img, right_img, T_map_cam)` (or
+`stereo_rig(left_info, right_info).points(...)`): points, grey values, normals and the
+optical centre in the map frame, ready for the occupancy grid.
 """
 from __future__ import annotations
 
@@ -263,29 +279,27 @@ class StereoRig:
         rl, rr = self.rectify(left_img, right_img)
         return self.cloud_from_disparity(self.disparity(rl, rr), rl)
 
-    def normals(self, disp: np.ndarray) -> np.ndarray:
-        """Unit surface normals (H, W, 3) in the RECTIFIED left frame from the disparity's
-        gradient: a plane a X + b Y + c Z = 1 has inverse depth 1/Z = a x + b y + c in the
-        normalised image coordinates, and d = f B / Z, so its normal is
-        (f du, f dv, d - du (u - cx) - dv (v - cy)) with du, dv the disparity's gradient per px.
-        The disparity is smoothed first (Gaussian, holes left out); oriented to the camera."""
+    def normals(self, disp: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Unit surface normals (N, 3) in the RECTIFIED left frame at pixels (v, u), from the
+        disparity's gradient: a plane a X + b Y + c Z = 1 has inverse depth
+        1/Z = a x + b y + c in the normalised image coordinates, and d = f B / Z, so its normal
+        is (f du, f dv, d - du (u - cx) - dv (v - cy)) with du, dv the disparity's gradient
+        per px. The disparity is smoothed first (Gaussian, holes left out); normals face the camera."""
         c = self.config
         ok = np.isfinite(disp)
-        w = ok.astype(np.float32)
         s = c.normal_sigma_px
         blur = lambda a: cv2.GaussianBlur(a, (0, 0), s)
-        ds = blur(np.where(ok, disp, 0.0).astype(np.float32)) / np.maximum(blur(w), 1e-6)
+        ds = blur(np.where(ok, disp, 0.0).astype(np.float32)) / np.maximum(blur(ok.astype(np.float32)), 1e-6)
         k = c.normal_step_px
-        du = np.zeros_like(ds)
-        dv = np.zeros_like(ds)
-        du[:, k:-k] = (ds[:, 2 * k:] - ds[:, :-2 * k]) / (2 * k)
-        dv[k:-k, :] = (ds[2 * k:, :] - ds[:-2 * k, :]) / (2 * k)
-        h, wd = ds.shape
-        u = np.arange(wd, dtype=np.float32)[None, :] - self.cx
-        v = np.arange(h, dtype=np.float32)[:, None] - self.cy
-        n = np.stack([self.f_px * du, self.f_px * dv, ds - du * u - dv * v], axis=-1)
-        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-        n *= -np.sign(n[..., 2:3] + 1e-12)                # face the camera (towards -z)
+        h, w = ds.shape
+        up, um = np.minimum(u + k, w - 1), np.maximum(u - k, 0)
+        vp, vm = np.minimum(v + k, h - 1), np.maximum(v - k, 0)
+        du = (ds[v, up] - ds[v, um]) / (up - um)
+        dv = (ds[vp, u] - ds[vm, u]) / (vp - vm)
+        d = ds[v, u]
+        n = np.stack([self.f_px * du, self.f_px * dv, d - du * (u - self.cx) - dv * (v - self.cy)], axis=1)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n *= -np.sign(n[:, 2:3] + 1e-12)                  # face the camera (towards -z)
         return n
 
     def cloud_from_disparity(self, disp: np.ndarray, rect_left: np.ndarray) -> StereoCloud:
@@ -302,7 +316,7 @@ class StereoRig:
         Y = (vv - self.cy) * Z / self.f_px
         rect = np.stack([X, Y, Z], axis=1)
         pts = rect @ self.R1                            # R1.T @ p for each row: rectified -> left camera
-        nrm = self.normals(disp)[gv[keep], gu[keep]].astype(np.float64) @ self.R1
+        nrm = self.normals(disp, gv[keep], gu[keep]).astype(np.float64) @ self.R1
         return StereoCloud(points_m=pts.astype(np.float32), grey=rect_left[gv[keep], gu[keep]],
                            origin_m=np.zeros(3), normals=nrm.astype(np.float32),
                            pixels=np.stack([uu, vv], axis=1).astype(np.float32))

@@ -12,7 +12,8 @@ camera's pose in the map frame) sees a face whole when each of its three vertice
 - is not occluded: walking from the vertex towards the optical centre over the height map
   (the mesh's own surface, interpolated on its triangles) in horizontal steps of half a
   cell, no surface rises more than `occlusion_tol_m` above the ray before the ray climbs
-  above the highest surface; unobserved cells occlude nothing.
+  above the highest surface (blocks of 8 x 8 cells whose highest point the rising ray is
+  already above are crossed in one step); unobserved cells occlude nothing.
 Among the views that see a face whole (and see its front: the cosine of the incidence
 angle, between the face normal and the ray from the face's centroid to the optical centre,
 is positive) the one with the largest cosine wins; ties keep the earlier view.
@@ -128,10 +129,13 @@ def _project(R, t, K, dist, r2max, p0, p1, p2):
 
 
 @njit(cache=True)
-def _visible_vertices(V, R, t, K, dist, r2max, W, H, C, D, n0, e0, cell, top_down, tol, min_z, out):
-    """out[v] = the vertex projects inside the image, in front, unoccluded."""
+def _visible_vertices(V, R, t, K, dist, r2max, W, H, C, D, BT, blk, n0, e0, cell, top_down, tol, min_z, out):
+    """out[v] = the vertex projects inside the image, in front, unoccluded. BT[bi, bj] is the
+    highest surface (least down) over the blk x blk cells of a block and their far edges: a
+    rising ray above it crosses the block without a look at its cells."""
     inv = 1.0 / cell
     step = 0.5 * cell
+    nbr, nbc = BT.shape
     for v in range(V.shape[0]):
         out[v] = False
         pn, pe, pd = V[v, 0], V[v, 1], V[v, 2]
@@ -143,12 +147,27 @@ def _visible_vertices(V, R, t, K, dist, r2max, W, H, C, D, n0, e0, cell, top_dow
         seen = True
         if L > 1e-9:
             rate = dd / L                                   # down change per horizontal metre (< 0: up)
+            un, ue = dn / L, de / L
             s = step
             while s < L:
                 rd = pd + rate * s
                 if rate < 0.0 and rd < top_down:            # above every surface: nothing left to hit
                     break
-                sd = _surface_down(D, n0, e0, inv, pn + dn * (s / L), pe + de * (s / L))
+                qn = pn + un * s
+                qe = pe + ue * s
+                x = (qn - n0) * inv
+                y = (qe - e0) * inv
+                bi = int(math.floor(x / blk))
+                bj = int(math.floor(y / blk))
+                if rate < 0.0 and 0 <= bi < nbr and 0 <= bj < nbc and BT[bi, bj] >= rd - tol:
+                    # the ray only rises from here: nothing in this block reaches it; go to its exit
+                    ex = ((bi + 1) * blk - x) / (un * inv) if un > 1e-12 else (
+                        (bi * blk - x) / (un * inv) if un < -1e-12 else 1e30)
+                    ey = ((bj + 1) * blk - y) / (ue * inv) if ue > 1e-12 else (
+                        (bj * blk - y) / (ue * inv) if ue < -1e-12 else 1e30)
+                    s += max(min(ex, ey), 0.0) + 1e-6
+                    continue
+                sd = _surface_down(D, n0, e0, inv, qn, qe)
                 if sd == sd and sd < rd - tol:              # the surface is above the ray
                     seen = False
                     break
@@ -250,6 +269,20 @@ class TextureBuilder:
         self._D = np.ascontiguousarray(hm.down_m(), dtype=np.float64)
         finite = self._D[np.isfinite(self._D)]
         self._top = float(finite.min()) if finite.size else 0.0
+        # per 8 x 8-cell block, its highest surface (least down) including the far edges'
+        # cells (the triangles of a block's last quads reach them); NaN cells occlude nothing
+        b = 8
+        Dn = np.where(np.isfinite(self._D), self._D, np.inf)
+        rows, cols = Dn.shape
+        nbr, nbc = -(-rows // b), -(-cols // b)
+        pad = np.full((nbr * b + 1, nbc * b + 1), np.inf)
+        pad[:rows, :cols] = Dn
+        core = pad[:nbr * b, :nbc * b].reshape(nbr, b, nbc, b).min(axis=(1, 3))
+        edge_r = pad[b::b, :nbc * b].reshape(nbr, nbc, b).min(axis=2)        # row (bi + 1) b
+        edge_c = pad[:nbr * b, b::b].reshape(nbr, b, nbc).min(axis=1)        # col (bj + 1) b
+        corner = pad[b::b, b::b]
+        self._block = b
+        self._BT = np.minimum(np.minimum(core, edge_r), np.minimum(edge_c, corner))
         F = len(mesh.faces)
         self._faces = np.ascontiguousarray(mesh.faces)
         self._normals = np.ascontiguousarray(mesh.face_normals) if F else np.zeros((0, 3))
@@ -288,7 +321,7 @@ class TextureBuilder:
             return 0
         hm, cfg = self.hm, self.config
         _visible_vertices(self.mesh.vertices_m, R, t, K, dist, r2max, cam.width, cam.height, C, self._D,
-                          hm.north0_m, hm.east0_m, hm.cell_m, self._top, cfg.occlusion_tol_m,
+                          self._BT, self._block, hm.north0_m, hm.east0_m, hm.cell_m, self._top, cfg.occlusion_tol_m,
                           cfg.min_depth_m, self._vis)
         n_imp = _choose_faces(self._faces, self._normals, self._centres, self._vis, C, index,
                               self.face_cos, self.face_view, self._improved)

@@ -5,8 +5,8 @@ per stage and measured against the world's DEM and orthophoto.
     python -m tools.bench.dense [--seed 1] [--spacing 0.6] [--baseline 0.3] [--free-every 4]
                                 [--frames N] [--out DIR]
 
-Flight: lanes along north over the 42 x 32 m area (NED north -3..39, east -3..29), 4.5 m
-apart, from 2 m south to 2 m north of it, each at its own height of 5-12 m above the datum
+Flight: seven lanes along north over the 42 x 32 m area (NED north -3..39, east -3..29),
+4.5 m apart from east -1.5 to 25.5, from 2 m south to 2 m north of it, each at its own height of 5-12 m above the datum
 and at least 3 m above the highest surface within 3 m of its track (the tower lane flies at
 11.3 m); heading along the lane with +-15 deg of seeded yaw and +-3 deg of roll and pitch;
 a stereo frame every `spacing` metres of track (0.6 m: 3 Hz at 1.8 m/s). The pair is the
@@ -95,7 +95,7 @@ def nadir_pair(baseline_m: float = 0.3) -> tuple[CameraSpec, CameraSpec, str]:
 def flight(world: World, seed: int = 1, spacing_m: float = 0.6, lane_gap_m: float = 4.5) -> list[np.ndarray]:
     """T_world_body (4 x 4) of every stereo frame of the lawn-mower flight (module docstring)."""
     rng = np.random.default_rng(seed)
-    lanes = np.arange(AREA_E[0] + 2.5, AREA_E[1] - 1.0, lane_gap_m)
+    lanes = np.arange(AREA_E[0] + 1.5, AREA_E[1] - 2.0, lane_gap_m)
     nominal = (6.0, 9.0, 12.0, 5.0, 8.0, 11.0, 7.0, 10.0)
     out = []
     for k, e in enumerate(lanes):

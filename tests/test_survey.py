@@ -65,3 +65,95 @@ def test_the_vehicle_origin_is_where_the_map_is_read():
     moved = ObstacleHeights(world, corridor_m=0.1, origin_ne_m=(1.0, 1.0))    # vehicle origin over the block
     assert moved.along((0.0, 0.0), (0.0, 0.0)) == 4.0
     assert moved.along((-0.9, -0.9), (-0.9, -0.9)) == 0.0
+
+
+# ------------------------------------------------------------------------------- the team survey
+
+from bridge.worldgen import TAKEOFF_NED  # noqa: E402
+from companion.survey import (PADS_NE_M, TEAM_AREA_E, TEAM_AREA_N, TEAM_SHORT, SurveyPath, TeamSurvey,  # noqa: E402
+                              footprint_coverage, in_world, team_paths, track_crossings)
+
+
+def world_paths(paths):
+    return [SurveyPath(in_world(p, TAKEOFF_NED[k]), p.speed_mps, p.yaw_rate_dps) for k, p in enumerate(paths)]
+
+
+@pytest.fixture(scope="module")
+def area():
+    return {seed: firefighter_area(seed, m_per_px=0.05) for seed in (1, 2)}
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_team_survey_covers_the_area_loops_crosses_and_keeps_clear(area, seed):
+    world = area[seed]
+    paths = team_paths(seed, 3, ObstacleHeights(world))
+    assert PADS_NE_M == TAKEOFF_NED
+    wp = world_paths(paths)
+    for k, (p, w) in enumerate(zip(paths, wp)):
+        local = p.waypoints
+        # starts and ends at the take-off hold above its own pad, and passes over it once mid-way
+        assert np.array_equal(local[0], [0, 0, -3, 0]) and np.allclose(local[-1, :3], [0, 0, -3])
+        over_pad = [i for i in range(2, len(local) - 2) if np.allclose(local[i, :2], 0.0)]
+        assert over_pad, f"mav{k + 1} never passes over its start mid-way"
+        assert np.allclose(w.waypoints[0, :2], TAKEOFF_NED[k])
+        alts = -local[1:-1, 2]
+        assert alts.min() >= 4.0 - 1e-9 and alts.max() <= 12.0       # 4-12 m (but the take-off hold)
+        assert p.duration_s() >= 180.0                                # at least 3 minutes of survey
+        assert least_clearance(world, w) >= 2.0 - 1e-6                # clear of every structure
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert len(track_crossings(wp[i].waypoints, wp[j].waypoints)) >= 2, (i + 1, j + 1)
+    ground = footprint_coverage(wp, TEAM_AREA_N, TEAM_AREA_E)
+    assert ground.all()                                               # every cell of the area, at the datum
+    dem = footprint_coverage(wp, TEAM_AREA_N, TEAM_AREA_E, cell_m=0.5, surface=np.vectorize(world.height_at))
+    assert dem.mean() > 0.99                                          # ... and almost all on the roofs too
+
+
+def test_team_paths_depend_on_the_seed_only():
+    a, b, c = (team_paths(s, 3) for s in (1, 1, 2))
+    assert all(np.array_equal(p.waypoints, q.waypoints) and p.speed_mps == q.speed_mps for p, q in zip(a, b))
+    assert all(p.waypoints.shape != q.waypoints.shape or not np.allclose(p.waypoints, q.waypoints)
+               for p, q in zip(a, c))
+
+
+def test_the_short_team_survey_still_loops_and_crosses(area):
+    paths = team_paths(1, 3, ObstacleHeights(area[1]), TEAM_SHORT)
+    wp = world_paths(paths)
+    assert all(p.duration_s() < 30.0 for p in paths)
+    for p in paths:
+        assert any(np.allclose(x[:2], 0.0) for x in p.waypoints[2:-2])
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert track_crossings(wp[i].waypoints, wp[j].waypoints)
+    assert footprint_coverage(wp, TEAM_SHORT.area_n, TEAM_SHORT.area_e).all()
+
+
+def test_a_path_too_short_for_the_minimum_is_flown_slower():
+    fast = team_paths(3, 2, survey=TeamSurvey(area_n=(-3.0, 9.0), area_e=(-3.0, 9.0), min_flight_s=0.0))
+    slow = team_paths(3, 2, survey=TeamSurvey(area_n=(-3.0, 9.0), area_e=(-3.0, 9.0), min_flight_s=60.0))
+    for f, s in zip(fast, slow):
+        assert np.array_equal(f.waypoints, s.waypoints)
+        assert s.speed_mps < f.speed_mps and 60.0 <= s.duration_s() < 60.5
+
+
+def test_track_crossings():
+    x = np.array([(0.0, 0.0), (10.0, 10.0)])
+    assert track_crossings(x, np.array([(0.0, 10.0), (10.0, 0.0)])) == [(5.0, 5.0)]
+    assert track_crossings(x, np.array([(1.0, 0.0), (11.0, 10.0)])) == []           # parallel
+    assert track_crossings(x, np.array([(10.0, 10.0), (20.0, 0.0)])) == []          # touching at an end
+    lawn = np.array([(0.0, 0.0), (0.0, 10.0), (2.0, 10.0), (2.0, 0.0)])
+    assert len(track_crossings(lawn, np.array([(-1.0, 5.0), (3.0, 5.0)]))) == 2
+
+
+def test_footprint_coverage_is_the_pinhole_view_turned_with_the_heading():
+    from airframes.firefly import CAM0
+    tx, ty = (min(CAM0.cx, 751 - CAM0.cx) / CAM0.fx, min(CAM0.cy, 479 - CAM0.cy) / CAM0.fy)
+    hover = SurveyPath(np.array([(0.0, 0.0, -10.0, np.pi / 2), (0.0, 0.0, -10.0, np.pi / 2)]))   # facing east
+    seen = footprint_coverage([hover], (-20.0, 20.0), (-20.0, 20.0), cell_m=0.1)
+    rows, cols = np.nonzero(seen)
+    north = -20.0 + 0.1 * (rows + 0.5)
+    east = -20.0 + 0.1 * (cols + 0.5)
+    # facing east, the image's x (body right) runs south: the wide side along north
+    assert abs(north).max() == pytest.approx(10 * tx, abs=0.1) and abs(east).max() == pytest.approx(10 * ty, abs=0.1)
+    low = footprint_coverage([hover], (-20.0, 20.0), (-20.0, 20.0), cell_m=0.1, surface=lambda n, e: 5.0 + 0 * n)
+    assert low.sum() == pytest.approx(seen.sum() / 4, rel=0.05)       # a surface 5 m up: half the size each way

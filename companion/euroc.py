@@ -389,6 +389,7 @@ class EurocWriter:
         self._closed = False
         self._frames = _FrameWriter(frame_queue) if frame_queue > 0 else None
         self.encode_s = 0.0                   # time spent encoding PNGs (on the writer's thread if any)
+        self.encode_cpu_s = 0.0               # ... CPU time of the thread that encoded
 
     # ---- set-up
 
@@ -450,9 +451,10 @@ class EurocWriter:
 
     def _store_frame(self, stream: _Stream, t: int, name: str, path: Path, img: np.ndarray) -> None:
         import time
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.thread_time()
         data = encode_png(img)
         self.encode_s += time.perf_counter() - w0
+        self.encode_cpu_s += time.thread_time() - c0
         path.write_bytes(data)
         stream.f.write(f"{t},{name}\n")
         stream.f.flush()

@@ -1,5 +1,6 @@
 """Shared test helpers: free loopback ports, so two test runs on one machine do not collide."""
 import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -38,3 +39,88 @@ def udp_port() -> int:
 @pytest.fixture
 def tcp_port() -> int:
     return free_port(socket.SOCK_STREAM)
+
+
+# ----------------------------------------------------------------------------------------- the team recording
+
+TEAM_RECORDING_TIMEOUT_S = 1200     # the recording takes ~2 min on an idle 2-core machine; more when it is shared
+
+
+@pytest.fixture(scope="session")
+def team_recording(tmp_path_factory) -> Path:
+    """A short three-vehicle recording made once per test session: `sfly record --vehicles 3 --short
+    --seed 1` (companion.survey.TEAM_SHORT: ~20 s of survey per vehicle over the apron around the
+    pads, every path looping through its start and crossing the others, 4-7 m up), the folder
+    DIR/mav1 .. DIR/mav3, each a EuRoC data set (mav0/cam0 30 Hz, cam1 + cam2 the nadir stereo pair
+    at 3 Hz, imu0, state_groundtruth_estimate0 in the common world frame, vo0 with the onboard VO's
+    frame poses and keyframes) with groundtruth.tum and run.rrd, and DIR/record.json (the paths in
+    the world frame, each vehicle's summary). Shared by tests/test_record.py and the mapper's tests;
+    read it, do not write into it."""
+    import subprocess
+    out = tmp_path_factory.mktemp("team") / "rec"
+    r = subprocess.run(SFLY + ["record", "--vehicles", "3", "--short", "--seed", "1", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=TEAM_RECORDING_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+def shadow(src, dst):
+    """A copy of a folder made of symbolic links (files) and real directories, so that single files
+    can be replaced in it without copying the images."""
+    for p in sorted(src.rglob("*")):
+        q = dst / p.relative_to(src)
+        if p.is_dir():
+            q.mkdir(parents=True, exist_ok=True)
+        else:
+            q.parent.mkdir(parents=True, exist_ok=True)
+            q.symlink_to(p.resolve())
+
+
+def replace_file(path, data: bytes):
+    path.unlink()
+    path.write_bytes(data)
+
+
+@pytest.fixture(scope="session")
+def other_world(tmp_path_factory):
+    """One vehicle over another world (seed 9): its data never overlaps the team's."""
+    out = tmp_path_factory.mktemp("other") / "rec"
+    r = subprocess.run(SFLY + ["record", "--short", "--seed", "9", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+@pytest.fixture(scope="session")
+def team_map(team_recording, other_world, tmp_path_factory):
+    """`sfly map` over the team plus a fourth vehicle from another world, with a corrupt stereo
+    image, a corrupt keyframe image and the fourth vehicle's cam0 calibration changed."""
+    base = tmp_path_factory.mktemp("teammap")
+    data = base / "data"
+    for k in (1, 2, 3):
+        shadow(team_recording / f"mav{k}", data / f"mav{k}")
+    shadow(other_world, data / "mav4")
+    cam1 = sorted((data / "mav2" / "mav0" / "cam1" / "data").iterdir())[5]
+    replace_file(cam1, b"\x89PNG\r\n\x1a\n but then nothing of the kind")
+    kf_t = (data / "mav1" / "mav0" / "vo0" / "keyframes.csv").read_text().splitlines()[3].split(",")[0]
+    replace_file(data / "mav1" / "mav0" / "cam0" / "data" / f"{kf_t}.png", b"garbage")
+    yaml = data / "mav4" / "mav0" / "cam0" / "sensor.yaml"
+    text = yaml.read_text()
+    replace_file(yaml, text.replace("458.654", "460.0").encode())
+    out = base / "map"
+    r = subprocess.run(SFLY + ["map", str(data), "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=1200)
+    return out, r
+
+
+SHARED_RECORDINGS = {"team_recording", "other_world", "team_map"}
+
+
+def pytest_collection_modifyitems(items):
+    """A test that uses the team recording may be the one that makes it: give it the time for that.
+    Under pytest-xdist (`-n 2 --dist loadgroup`, the default: pyproject.toml) session fixtures are
+    made once per worker, so every user of the recording goes to one worker, in one group."""
+    for item in items:
+        if SHARED_RECORDINGS & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.timeout(TEAM_RECORDING_TIMEOUT_S + 300))
+            item.add_marker(pytest.mark.xdist_group("team_recording"))

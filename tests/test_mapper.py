@@ -166,56 +166,7 @@ import json
 import shutil
 import subprocess
 
-from conftest import ROOT, SFLY, rerun_verify_and_list
-
-
-def _shadow(src, dst):
-    """A copy of a folder made of symbolic links (files) and real directories, so that single files
-    can be replaced in it without copying the images."""
-    for p in sorted(src.rglob("*")):
-        q = dst / p.relative_to(src)
-        if p.is_dir():
-            q.mkdir(parents=True, exist_ok=True)
-        else:
-            q.parent.mkdir(parents=True, exist_ok=True)
-            q.symlink_to(p.resolve())
-
-
-def _replace(path, data: bytes):
-    path.unlink()
-    path.write_bytes(data)
-
-
-@pytest.fixture(scope="module")
-def other_world(tmp_path_factory):
-    """One vehicle over another world (seed 9): its data never overlaps the team's."""
-    out = tmp_path_factory.mktemp("other") / "rec"
-    r = subprocess.run(SFLY + ["record", "--short", "--seed", "9", "--out", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=1200)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return out
-
-
-@pytest.fixture(scope="module")
-def team_map(team_recording, other_world, tmp_path_factory):
-    """`sfly map` over the team plus a fourth vehicle from another world, with a corrupt stereo
-    image, a corrupt keyframe image and the fourth vehicle's cam0 calibration changed."""
-    base = tmp_path_factory.mktemp("teammap")
-    data = base / "data"
-    for k in (1, 2, 3):
-        _shadow(team_recording / f"mav{k}", data / f"mav{k}")
-    _shadow(other_world, data / "mav4")
-    cam1 = sorted((data / "mav2" / "mav0" / "cam1" / "data").iterdir())[5]
-    _replace(cam1, b"\x89PNG\r\n\x1a\n but then nothing of the kind")
-    kf_t = (data / "mav1" / "mav0" / "vo0" / "keyframes.csv").read_text().splitlines()[3].split(",")[0]
-    _replace(data / "mav1" / "mav0" / "cam0" / "data" / f"{kf_t}.png", b"garbage")
-    yaml = data / "mav4" / "mav0" / "cam0" / "sensor.yaml"
-    text = yaml.read_text()
-    _replace(yaml, text.replace("458.654", "460.0").encode())
-    out = base / "map"
-    r = subprocess.run(SFLY + ["map", str(data), "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=1200)
-    return out, r
+from conftest import ROOT, SFLY, replace_file as _replace, rerun_verify_and_list, shadow as _shadow
 
 
 def test_team_map_runs_and_says_what_it_skipped(team_map):

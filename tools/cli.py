@@ -246,17 +246,54 @@ def cmd_autopilot(args) -> int:
 def cmd_record(args) -> int:
     import dataclasses
     from common.config import Scenario
-    from tools.record import record
+    from tools.record import record, record_team
     from tools.sequences import sequence_path
 
     sc = _load_scenario(args) if args.scenario else None
     out = Path(args.out)
-    if (out / "mav0").exists():
-        raise SflyError(f"{out}/mav0 exists: choose another --out or remove it")
+    n = args.vehicles if args.vehicles is not None else 1
+    if n < 1:
+        raise SflyError(f"--vehicles {n}: must be at least 1")
+    if args.workers is not None and args.workers < 1:
+        raise SflyError(f"--workers {args.workers}: must be at least 1")
     seed = args.seed if args.seed is not None else 1
     dataclasses.replace(sc or Scenario(), seed=seed).validate()      # the seed is used before the flight
-    path, world = sequence_path(args.sequence, seed)
-    s = record(out, seed=seed, duration_s=args.duration, stereo=not args.mono, scenario=sc, path=path, world=world)
+    if n > 1:
+        if args.sequence:
+            raise SflyError("--sequence names a one-vehicle flight; a team (--vehicles > 1) flies the team survey")
+        from companion.survey import TEAM_SHORT, TeamSurvey
+        r = record_team(out, seed=seed, vehicles=n, workers=args.workers, duration_s=args.duration,
+                        stereo=not args.mono, vo=not args.no_vo, scenario=sc,
+                        survey=TEAM_SHORT if args.short else TeamSurvey(), path_seed=args.path_seed)
+        for s in r["vehicles"]:
+            cut = "" if s["survey_completed"] else ", cut short"
+            hits = f", {s['collisions']} flights into structures" if s["collisions"] else ""
+            kfs = f", {s['vo']['keyframes_written']} VO keyframes" if s["vo"] else ""
+            print(f"{s['vehicle']}: {s['sim_time_s']:.1f} s, {s['frames']} frames, survey {s['path_length_m']:.0f} m "
+                  f"{s['path_duration_s']:.0f} s{cut}{hits}{kfs}, {s['wall_time_s']:.0f} s")
+        cross = ", ".join(f"{k} {v}" for k, v in r["crossings"].items())
+        procs = f"{r['workers']} process{'es' if r['workers'] > 1 else ''}"
+        print(f"recorded {n} vehicles in {r['wall_time_s']:.1f} s ({procs} at once); "
+              f"path crossings: {cross}")
+        print(f"EuRoC data sets: {out}/mav1 .. {out}/mav{n}")
+        return 0
+    if (out / "mav0").exists():
+        raise SflyError(f"{out}/mav0 exists: choose another --out or remove it")
+    if args.short:
+        if args.sequence:
+            raise SflyError("--short and --sequence name two different flights")
+        from bridge.worldgen import scenario_world
+        from companion.survey import TEAM_SHORT, ObstacleHeights, team_paths
+        world = (sc.world if sc and sc.world else None) or "firefighter"
+        terrain = scenario_world(world, seed, (sc or Scenario()).world_margin_m)
+        path = team_paths(seed if args.path_seed is None else args.path_seed, 1,
+                          ObstacleHeights(terrain) if terrain is not None else None, TEAM_SHORT)[0]
+    else:
+        if args.sequence and args.path_seed is not None:
+            raise SflyError("--path-seed seeds the survey; --sequence names a fixed flight")
+        path, world = sequence_path(args.sequence, seed)
+    s = record(out, seed=seed, duration_s=args.duration, stereo=not args.mono, scenario=sc, path=path, world=world,
+               vo=not args.no_vo, stop_after_survey=args.short, path_seed=args.path_seed)
     hits = f", {s['collisions']} flights into structures" if s["collisions"] else ""
     print(f"recorded {s['sim_time_s']:.1f} s ({s['frames']} frames of {', '.join(s['cameras'])}, {args.sequence or 'survey'} "
           f"{s['path_length_m']:.0f} m{'' if s['survey_completed'] else ', cut short'}{hits}) in {s['wall_time_s']:.1f} s")
@@ -335,6 +372,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mono", action="store_true", help="only the downward camera cam0")
     r.add_argument("--sequence", help="a named flight (tools/sequences.py: hover, slow, fast, rotation, altitude, "
                    "structures, textureless, saturated, fast-rotation; default: the seeded survey)")
+    r.add_argument("--vehicles", type=int, help="vehicles (default 1: one EuRoC folder OUT/mav0; N > 1: the team "
+                   "survey, OUT/mav1 .. OUT/mavN, each vehicle in a process of its own)")
+    r.add_argument("--workers", type=int, help="vehicle processes at once (default: one per vehicle)")
+    r.add_argument("--short", action="store_true", help="the short team survey (12 m x 12 m around the pads, "
+                   "~20 s per vehicle), recorded until the survey ends (no landing); a team's recording always ends so")
+    r.add_argument("--no-vo", action="store_true", help="no onboard VO keyframes (mav0/vo0)")
+    r.add_argument("--path-seed", type=int, help="seed of the survey path (default: --seed); the world and the "
+                   "sensors keep --seed, so a map can be tested with flights it was not built from")
     r.add_argument("--out", required=True, help="data-set folder")
     r.set_defaults(func=cmd_record)
 
@@ -363,8 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
     f.set_defaults(func=cmd_fly)
 
-    from tools import map as map_cli, params_cli
+    from tools import groundstation as groundstation_cli, localise as localise_cli, map as map_cli, params_cli
     map_cli.register(sub)
+    localise_cli.register(sub)
+    groundstation_cli.register(sub)
     params_cli.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 

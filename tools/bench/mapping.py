@@ -98,12 +98,22 @@ def height_figures(hm, world, align, texture=None) -> dict:
     c = np.round((W[:, 1:2] + np.linspace(-half, half, 5)[None, :] - world.east0_m) / world.m_per_px).astype(int)
     r = np.clip(r, 0, world.shape[0] - 1)
     c = np.clip(c, 0, world.shape[1] - 1)
-    h_top = world.height_m[r[:, :, None], c[:, None, :]].reshape(len(W), -1).max(axis=1)
+    block = world.height_m[r[:, :, None], c[:, None, :]].reshape(len(W), -1)
+    h_top, h_low = block.max(axis=1), block.min(axis=1)
     e_c, e_t = h_est - h_centre, h_est - h_top
+    # against the range of the DEM within the cell: a cell across a wall holds both the roof and the
+    # ground, and either is right for it (the centre's value flips with a millimetre's offset)
+    e_r = np.where(h_est > h_top, h_est - h_top, np.where(h_est < h_low, h_est - h_low, 0.0))
+    step = (h_top - h_low) > 0.3                       # cells across a step of the DEM (a wall, a roof edge)
     area = (AREA_N[1] - AREA_N[0]) * (AREA_E[1] - AREA_E[0])
     out = {"observed_share": float(len(W) * (hm.cell_m * s) ** 2 / area),
            "rms_vs_centre_m": float(np.sqrt(np.mean(e_c ** 2))), "p95_vs_centre_m": float(np.percentile(np.abs(e_c), 95)),
            "rms_vs_cell_top_m": float(np.sqrt(np.mean(e_t ** 2))), "p95_vs_cell_top_m": float(np.percentile(np.abs(e_t), 95)),
+           "rms_vs_cell_range_m": float(np.sqrt(np.mean(e_r ** 2))),
+           "p95_vs_cell_range_m": float(np.percentile(np.abs(e_r), 95)),
+           "step_cells_share": float(step.mean()),
+           "rms_vs_centre_off_steps_m": float(np.sqrt(np.mean(e_c[~step] ** 2))) if (~step).any() else float("nan"),
+           "rms_vs_centre_on_steps_m": float(np.sqrt(np.mean(e_c[step] ** 2))) if step.any() else float("nan"),
            "bias_m": float(np.median(e_c))}
     if texture is not None and hasattr(texture, "cell_grey"):
         g = texture.cell_grey[ii, jj].astype(float)
@@ -164,6 +174,11 @@ def main(argv=None) -> int:
               f"cell centres RMS {hf['rms_vs_centre_m'] * 100:.1f} cm p95 {hf['p95_vs_centre_m'] * 100:.1f} cm; vs the "
               f"cell's highest point RMS {hf['rms_vs_cell_top_m'] * 100:.1f} cm p95 {hf['p95_vs_cell_top_m'] * 100:.1f} cm;"
               f" median bias {hf['bias_m'] * 100:.1f} cm")
+        print(f"  against the DEM's range within each cell: RMS {hf['rms_vs_cell_range_m'] * 100:.1f} cm p95 "
+              f"{hf['p95_vs_cell_range_m'] * 100:.1f} cm; {hf['step_cells_share'] * 100:.1f} % of the cells lie across a "
+              f"step of the DEM (> 0.3 m within the cell): at their centres RMS "
+              f"{hf['rms_vs_centre_on_steps_m'] * 100:.0f} cm, at the other cells' RMS "
+              f"{hf['rms_vs_centre_off_steps_m'] * 100:.1f} cm")
         if "texture_mad" in hf:
             print(f"texture: mean abs difference to the orthophoto {hf['texture_mad']:.1f} grey levels "
                   f"({hf['texture_mad_fitted']:.1f} after one gain/offset fit) over {hf['texture_share'] * 100:.0f} % "

@@ -271,6 +271,12 @@ class EkfConfig:
     nis_window: int = 30                    # windowed NIS test over this many poses
     nis_window_probability: float = 0.999
     max_position_sigma_m: float = 100.0
+    # absolute poses (update_world_pose): the drift the VO's anchored world hides, per second since
+    # the last one (position, heading), and its cap
+    world_drift_mps: float = 0.02
+    world_drift_rps: float = 0.002
+    world_drift_max_m: float = 2.0
+    world_drift_max_rad: float = 0.2
     iterations: int = 1                     # > 1: iterated EKF update (re-linearised at the correction)
     min_scale: float = 1e-3
     max_gyro_rps: float = 35.0              # beyond the sensor's range: a sample is refused (ADIS16448: 17 rad/s)
@@ -321,6 +327,10 @@ class EkfHealth:
     last_reset_reason: str = ""
     last_nis: float = math.nan
     nis_window: list = field(default_factory=list)
+    world_accepted: int = 0          # absolute poses (update_world_pose) applied
+    world_rejected: int = 0          # ... that failed the gate
+    world_too_old: int = 0           # ... older than the delay buffer
+    last_world_nis: float = math.nan
 
     @property
     def nis_window_mean(self) -> float:
@@ -414,6 +424,7 @@ class VisualInertialEkf:
         self._u = np.zeros(6)              # the newest IMU sample
         self._pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
         self._last_meas_ns: int | None = None
+        self._last_world_ns: int | None = None     # the last absolute pose (update_world_pose) applied
         self._meas_snapshot: tuple | None = None    # (t, x, P, u) at the last pose, if between IMU samples
         self._restart = False                       # the next IMU sample starts the propagation afresh
         self._gate = chi2_quantile(cfg.gate_probability, 6)
@@ -639,8 +650,53 @@ class VisualInertialEkf:
             return UpdateStatus.DEFERRED
         return self._apply(t, z_p, z_q, Rm)
 
-    def _apply(self, t: int, z_p, z_q, Rm) -> UpdateStatus:
-        if self._last_meas_ns is not None and t <= self._last_meas_ns:
+    def update_world_pose(self, t_ns: int, p_w_i, q_w_i, R=None, *, motion_sigma_mps: float = 0.05,
+                          motion_sigma_rps: float = 0.01) -> UpdateStatus:
+        """An absolute pose of the IMU in the filter's world (a global localisation mapped into it):
+        p_w_i (m), q_w_i (body -> world), stamped at its image's time t_ns, which is older than the
+        VO poses already applied (it went to the ground station and back). It is carried to the
+        time of the newest measurement by the filter's own motion since t_ns (from the delay
+        buffer), its covariance widened by motion_sigma_* per second of that, and applied there,
+        so that no later VO correction is undone. R: 6x6 over (position m, attitude rad in the body
+        frame). Refused (counted in health.world_*) when it fails the gate; it never resets the filter."""
+        z_p = np.asarray(p_w_i, dtype=float).reshape(3)
+        z_q = np.asarray(q_w_i, dtype=float).reshape(4)
+        Rm = np.asarray(R, dtype=float) if R is not None else np.diag([0.05 ** 2] * 3 + [math.radians(0.5) ** 2] * 3)
+        if not (np.isfinite(z_p).all() and np.isfinite(z_q).all() and np.isfinite(Rm).all()) \
+                or abs(np.linalg.norm(z_q) - 1.0) > 1e-3 or Rm.shape != (6, 6):
+            self.health.invalid += 1
+            return UpdateStatus.INVALID
+        if not self.initialised:
+            self.health.uninitialised += 1
+            return UpdateStatus.UNINITIALISED
+        buf = self._buf
+        t_k = int(t_ns) - int(round(self.cfg.vision_time_offset_s * 1e9))      # the image's time, as update_pose
+        if t_k > self.t_ns:
+            self.health.invalid += 1                  # from the future of the IMU
+            return UpdateStatus.INVALID
+        t_m = self._last_meas_ns if self._last_meas_ns is not None else self.t_ns
+        t_m = max(t_m, t_k)                           # newer than every measurement: applied at its stamp
+        i = buf.find(t_k)
+        j = buf.find(t_m)
+        if i is None or j is None:
+            self.health.world_too_old += 1
+            return UpdateStatus.TOO_OLD
+        x_k = buf.x[buf.slot(i)]
+        snap = self._meas_snapshot
+        x_m = snap[1] if snap is not None and snap[0] == t_m else buf.x[buf.slot(j)]
+        # the filter's motion from t_k to t_m, applied to the fix
+        R_k, R_m = dcm(x_k[X_Q]), dcm(x_m[X_Q])
+        R_z = dcm(_normalised(z_q))
+        R_new = R_z @ R_k.T @ R_m
+        p_new = z_p + R_z @ (R_k.T @ (x_m[X_P] - x_k[X_P]))
+        dt = max(0.0, (t_m - t_k) * 1e-9)
+        Rm = Rm.copy()
+        Rm[:3, :3] += np.eye(3) * (motion_sigma_mps * dt) ** 2
+        Rm[3:, 3:] += np.eye(3) * (motion_sigma_rps * dt) ** 2
+        return self._apply(t_m, p_new, dcm_to_quat(R_new), Rm, model="world")
+
+    def _apply(self, t: int, z_p, z_q, Rm, model: str = "vo") -> UpdateStatus:
+        if self._last_meas_ns is not None and (t < self._last_meas_ns or (t == self._last_meas_ns and model == "vo")):
             self.health.out_of_order += 1
             return UpdateStatus.OUT_OF_ORDER
         buf = self._buf
@@ -663,7 +719,28 @@ class VisualInertialEkf:
             dt = (t - t0) * 1e-9
             x, P = _propagate(x, P, u0, u_t, dt, self._qd_for(dt), self._qaux, self._w_ie)
         self._last_meas_ns = t
-        if not self.anchored:
+        if model == "world":
+            # the drift since the last absolute pose, which the anchored VO cannot see: widen the
+            # position and heading so that the fix corrects them
+            last = self._last_world_ns
+            dt_w = (t - last) * 1e-9 if last is not None else 1e9
+            P = P.copy()
+            cfg = self.cfg
+            P[E_P, E_P] += _I3 * min(cfg.world_drift_mps * dt_w, cfg.world_drift_max_m) ** 2
+            R_wi = dcm(x[X_Q])
+            ez = R_wi.T[:, 2]                         # world z in the body frame: the heading's error axis
+            P[E_TH, E_TH] += np.outer(ez, ez) * min(cfg.world_drift_rps * dt_w, cfg.world_drift_max_rad) ** 2
+            x_before = x
+            result = self._correct(x, P, z_p, z_q, Rm, model)
+            if result is None:
+                self.health.world_rejected += 1
+                return UpdateStatus.REJECTED
+            x, P = result
+            self._carry_anchor(x_before, x)
+            self._last_world_ns = t
+            self.health.world_accepted += 1
+            status = UpdateStatus.ACCEPTED
+        elif not self.anchored:
             x, P = self._anchor(x, P, z_p, z_q, Rm)
             status = UpdateStatus.ANCHORED
         else:
@@ -735,11 +812,38 @@ class VisualInertialEkf:
         H[3:6, E_THVW] = (R_ci @ R_wi.T)[:, :2]
         return H
 
-    def _correct(self, x, P, z_p, z_q, Rm):
+    def _carry_anchor(self, x_old, x_new) -> None:
+        """After an absolute pose moved the estimate, move the vision world's anchor with it (its
+        position and heading, about the camera), so that the next VO poses measure the motion from
+        the corrected pose instead of pulling it back to the drifted one."""
+        if not self.anchored:
+            return
+        R_old, R_new = dcm(x_old[X_Q]), dcm(x_new[X_Q])
+        c_old = x_old[X_P] + R_old @ x_old[X_PIC]
+        c_new = x_new[X_P] + R_new @ x_new[X_PIC]
+        D = R_new @ R_old.T
+        psi = math.atan2(D[1, 0], D[0, 0])
+        Rz = np.array([[math.cos(psi), -math.sin(psi), 0.0], [math.sin(psi), math.cos(psi), 0.0], [0.0, 0.0, 1.0]])
+        self.p_w_a = c_new + Rz @ (self.p_w_a - c_old)
+        qz_inv = np.array([math.cos(psi / 2), 0.0, 0.0, -math.sin(psi / 2)])
+        self.q_v_w_anchor = _normalised(qmul(self.q_v_w_anchor, qz_inv))
+        x_new[X_QVW] = _normalised(qmul(x_new[X_QVW], qz_inv))
+
+    def _world_model(self, x):
+        """h(x) and H of an absolute IMU pose in the filter's world (update_world_pose)."""
+        H = np.zeros((6, N_E))
+        H[0:3, E_P] = _I3
+        H[3:6, E_TH] = _I3
+        return (x[X_P].copy(), x[X_Q].copy()), H
+
+    def _correct(self, x, P, z_p, z_q, Rm, model: str = "vo"):
         """One EKF correction; None when the innovation fails the gate."""
-        zp_hat, zq_hat = self.predict_pose(x)
+        if model == "world":
+            (zp_hat, zq_hat), H = self._world_model(x)
+        else:
+            zp_hat, zq_hat = self.predict_pose(x)
+            H = self.jacobian(x)
         r = np.concatenate([z_p - zp_hat, qlog(qmul(qconj(zq_hat), z_q))])
-        H = self.jacobian(x)
         PHt = P @ H.T
         S = H @ PHt + Rm
         try:
@@ -749,17 +853,22 @@ class VisualInertialEkf:
         y = np.linalg.solve(L, r)
         nis = float(y @ y)
         h = self.health
-        h.last_nis = nis
-        if nis > self._gate:
-            return None
-        h.nis_window.append(nis)
-        if len(h.nis_window) > self.cfg.nis_window:
-            h.nis_window.pop(0)
-            if h.nis_window_mean > self._window_gate:
-                h.nis_alarms += 1
-                if h.nis_alarms in (1, 10, 100, 1000):
-                    log.warning("EKF: windowed NIS %.1f above %.1f (%d alarms)", h.nis_window_mean,
-                                self._window_gate, h.nis_alarms)
+        if model == "world":
+            h.last_world_nis = nis
+            if nis > self._gate:
+                return None
+        else:
+            h.last_nis = nis
+            if nis > self._gate:
+                return None
+            h.nis_window.append(nis)
+            if len(h.nis_window) > self.cfg.nis_window:
+                h.nis_window.pop(0)
+                if h.nis_window_mean > self._window_gate:
+                    h.nis_alarms += 1
+                    if h.nis_alarms in (1, 10, 100, 1000):
+                        log.warning("EKF: windowed NIS %.1f above %.1f (%d alarms)", h.nis_window_mean,
+                                    self._window_gate, h.nis_alarms)
         K = np.linalg.solve(S, PHt.T).T          # P H^T S^-1
         K[~self._free] = 0.0
         dx = K @ r
@@ -767,9 +876,12 @@ class VisualInertialEkf:
         x = self._inject(x0, dx)
         for _ in range(self.cfg.iterations - 1):
             # iterated EKF (Gauss-Newton): linearise again at the corrected state
-            zp_hat, zq_hat = self.predict_pose(x)
+            if model == "world":
+                (zp_hat, zq_hat), H = self._world_model(x)
+            else:
+                zp_hat, zq_hat = self.predict_pose(x)
+                H = self.jacobian(x)
             r = np.concatenate([z_p - zp_hat, qlog(qmul(qconj(zq_hat), z_q))])
-            H = self.jacobian(x)
             PHt = P @ H.T
             S = H @ PHt + Rm
             K = np.linalg.solve(S, PHt.T).T

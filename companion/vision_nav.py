@@ -252,6 +252,7 @@ class VisionNavNode:
         self._streaming = False
         self._ever_armed = False
         self._resets = 0
+        self.ground = None                                # companion.ground_nav.GroundNav, if a ground link
 
     # ------------------------------------------------------------------ control
     def stop(self) -> None:
@@ -337,6 +338,8 @@ class VisionNavNode:
         if ekf.health.accepted > accepted:       # a deferred pose applied on this sample
             self._last_aid_ns = t_ns
         self._deliver(t_ns)
+        if self.ground is not None:
+            self.ground.on_imu(t_ns)
         if self.metres_per_unit is None:
             R = dcm(ekf.x[6:10])
             self._cam_hist.append((t_ns, ekf.x[0:3] + R @ ekf.x[17:20]))
@@ -394,6 +397,8 @@ class VisionNavNode:
             if st.first_pose_s is None:
                 st.first_pose_s = res.t_ns * 1e-9
         self.vo_rows.append((res.t_ns * 1e-9, res.state.value, res.inliers, p_m))
+        if self.ground is not None:
+            self.ground.on_frame(f, res)
 
     def _prescale(self) -> None:
         """The VO's unit (its initial baseline) in metres, from the filter's positions of the camera

@@ -329,3 +329,71 @@ def test_ekf_estimate_reaches_the_fcu_as_vision(flight):
     v_ned = dcm(ekf.q_w_i) @ (dcm(ekf.q_w_i).T @ ekf.v_w_i)
     assert np.allclose(v_ned, ekf.v_w_i)
     assert ev.stats.fused == 2 and ev.stats.unsupported == 0
+
+
+# --------------------------------------------------------------------------- absolute poses (ground station)
+def _drifting_run(flight, with_fixes: bool, seed=21, drift_mps=(0.03, -0.02, 0.0), t_fix0_s=8.0, latency_s=0.3):
+    """The VO's world drifts away (drift_mps, metres per second of flight, from 5 s); with_fixes:
+    absolute IMU poses in the filter's world (the truth there, 3 cm and 0.3 deg of noise) at 1 Hz
+    from t_fix0_s, each arriving latency_s after its stamp. Returns (position error at the end, m,
+    the filter)."""
+    rng = np.random.default_rng(seed)
+    drift = np.asarray(drift_mps)
+    frame = {}
+    fixes = []
+
+    def hook(k, pose, ekf):
+        t = pose.t_ns * 1e-9
+        if ekf.anchored and "C" not in frame:
+            q_ft, off = filter_world_from_truth(ekf, vo.q_v_w, vo.p_w_v, vo.scale)
+            frame.update(C=dcm(q_ft), q=q_ft, off=off)
+        if t > 5.0:
+            pose = dataclasses.replace(pose, p_v_c=pose.p_v_c + SCALE * dcm(vo.q_v_w) @ drift * (t - 5.0))
+        if with_fixes and "C" in frame:
+            if t >= t_fix0_s + len(fixes) and t < DURATION_S - 1:
+                i = flight.index(int(pose.t_ns // 1000))
+                p = frame["C"] @ flight.p_ned_m[i] + frame["off"] + rng.normal(0, 0.03, 3)
+                q = qmul(qmul(frame["q"], flight.q_wxyz[i]), qexp(rng.normal(0, math.radians(0.3), 3)))
+                fixes.append([pose.t_ns, pose.t_ns + int(latency_s * 1e9), p, q, None])
+            for f in fixes:
+                if f[4] is None and f[1] <= pose.arrival_ns:
+                    f[4] = ekf.update_world_pose(f[0], f[2], f[3], np.diag([0.03 ** 2] * 3 + [math.radians(0.3) ** 2] * 3))
+        return pose
+
+    from companion.ekf import filter_world_from_truth
+    vo, poses = _vo(flight, seed)
+    imu = imu_samples(flight, 200, seed=seed)
+    ekf = VisualInertialEkf(_config(flight, vo, world_drift_mps=0.05))   # the drift rate this VO has
+    run_ekf(flight, ekf, imu, poses, vo, before_pose=hook)
+    i = flight.index(int(imu.t_ns[-1] // 1000))
+    err = float(np.linalg.norm(ekf.p_w_i - (frame["C"] @ flight.p_ned_m[i] + frame["off"])))
+    return err, ekf, fixes
+
+
+def test_absolute_poses_bound_the_drift_of_the_vo(flight):
+    """A VO whose world drifts 3.6 cm/s: without absolute poses the filter follows it (about a metre
+    off after 35 s); with one per second, each 0.3 s late, it stays within a few centimetres, the
+    anchor carried along so that the VO does not pull it back, and no pose is refused."""
+    err_free, _, _ = _drifting_run(flight, with_fixes=False)
+    err_fix, ekf, fixes = _drifting_run(flight, with_fixes=True)
+    print(f"\nposition error after 40 s: VO alone {err_free:.2f} m, with absolute poses at 1 Hz {err_fix:.3f} m")
+    assert err_free > 0.8
+    assert err_fix < 0.12
+    assert ekf.health.world_accepted == len(fixes) >= 25 and ekf.health.world_rejected == 0
+    assert ekf.health.resets == 0
+
+
+def test_absolute_pose_refusals(flight):
+    vo, poses = _vo(flight, 3)
+    ekf = VisualInertialEkf(_config(flight, vo))
+    assert ekf.update_world_pose(10**9, (0, 0, 0), (1, 0, 0, 0)) is UpdateStatus.UNINITIALISED
+    imu = imu_samples(flight, 200, seed=3)
+    run_ekf(flight, ekf, imu, poses, vo)
+    assert ekf.update_world_pose(ekf.t_ns, (np.nan, 0, 0), (1, 0, 0, 0)) is UpdateStatus.INVALID
+    assert ekf.update_world_pose(ekf.t_ns, (0, 0, 0), (2, 0, 0, 0)) is UpdateStatus.INVALID
+    assert ekf.update_world_pose(1, (0, 0, 0), (1, 0, 0, 0)) is UpdateStatus.TOO_OLD      # before the buffer
+    assert ekf.health.world_too_old == 1
+    far = ekf.p_w_i + np.array([50.0, 0.0, 0.0])                                              # 50 m off: the gate
+    assert ekf.update_world_pose(ekf.t_ns + 1, ekf.p_w_i, ekf.q_w_i) is UpdateStatus.INVALID             # the future
+    assert ekf.update_world_pose(ekf._last_meas_ns - 200_000_000, far, ekf.q_w_i) is UpdateStatus.REJECTED
+    assert ekf.health.world_rejected == 1 and ekf.health.resets == 0

@@ -52,6 +52,9 @@ class FlyOptions:
     tlog: bool = True                        # companion.tlog in the run folder
     vision_stop_s: float | None = None       # --nav vision: stop the vision node then (the FCU's failsafe)
     vision: object | None = None             # companion.vision_nav.VisionNavConfig; None = defaults
+    ground_url: str | None = None            # --nav vision: the ground station's link (tcp:HOST:PORT)
+    ground: object | None = None             # companion.ground_nav.GroundNavConfig; None = defaults
+    ground_name: str | None = None           # the vehicle's name on the ground link (default mav<sysid>)
 
 
 def check_options(o: FlyOptions) -> None:
@@ -61,6 +64,11 @@ def check_options(o: FlyOptions) -> None:
         raise SflyError(f"--controller {o.controller}: unknown (known: {', '.join(CONTROLLERS)})")
     if o.duration_s is not None and not o.duration_s > 0:
         raise SflyError(f"--duration {o.duration_s}: must be positive")
+    if o.ground_url is not None:
+        if o.nav != "vision":
+            raise SflyError("--ground needs --nav vision (the ground station localises the companion's keyframes)")
+        from groundstation.link import parse_url
+        parse_url(o.ground_url, listen=False)
 
 
 def build_controller(o: FlyOptions, airframe):
@@ -166,6 +174,7 @@ def run_flight(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=Non
     v = sim.vehicles[0]
     af = sim.airframe
     nav_node = _attach_vision(sim, v, options) if vision else None
+    ground = _attach_ground(sim, v, nav_node, options) if nav_node is not None and options.ground_url else None
     if path is not None and sim.world is not None:
         # the minimum-snap trajectory from the take-off point, sampled: it is what is flown
         p_planned = plan.waypoints.trajectory((0.0, 0.0, -VISION_TAKEOFF_ALT_M), 0.0, plan.accel_max_mps2)
@@ -228,6 +237,9 @@ def run_flight(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=Non
             results["navigation"] = navigation_results(nav_node, truth, end_s)
             results["navigation_to_landing"] = navigation_results(nav_node, truth)
             results["vision_node"] = nav_node.summary()
+            if ground is not None:
+                results["ground"] = ground.summary()
+                ground.client.close()
             if path is not None:
                 results["path"] = {"name": path.name, "description": path.description,
                                    "planned_length_m": planned_m, "planned_duration_s": p_planned.duration_s,
@@ -286,9 +298,27 @@ def _attach_vision(sim, v, options: FlyOptions):
     return node
 
 
+def _attach_ground(sim, v, nav_node, options: FlyOptions):
+    """The ground link of the vision node (companion.ground_nav): its keyframes to the ground
+    station at options.ground_url, the global poses back into its filter."""
+    from companion.ground_nav import GroundNav, GroundNavConfig
+    from groundstation.link import GroundLinkClient, Hello
+    from tools.record import camera_info
+    cam = next(c for c in sim.camera_specs if c.name == "cam0")
+    name = options.ground_name or f"mav{v.sysid}"
+    client = GroundLinkClient(options.ground_url, Hello(name, v.sysid, Hello.camera_dict(camera_info(cam))))
+    g = GroundNav(nav_node, client, name, options.ground or GroundNavConfig())
+    nav_node.ground = g
+    return g
+
+
 def _write_vision(out: Path, nav_node, truth: np.ndarray, results: dict) -> None:
     from tools.vision_flight import write_estimate_tum
     write_estimate_tum(out / "estimate.tum", nav_node)
+    if nav_node.ground is not None and nav_node.ground.T_map_local is not None:
+        from tools.recorder import write_tum
+        rows = nav_node.ground.map_rows()
+        write_tum(out / "estimate_map.tum", rows, "the ground station's map frame (NED)")
     try:
         from tools.plots import plot_vision_navigation
         plot_vision_navigation(out, nav_node, truth, results)

@@ -95,8 +95,6 @@ class OnboardVo:
 
     def __init__(self, camera: CameraSpec, mav0: Path, vehicle: str, *, extra_orb: int = EXTRA_ORB,
                  imu_history_s: float = 2.0):
-        import cv2
-
         from companion.keyframes import KeyframeFolderWriter
         from companion.vision_nav import camera_pinhole, default_vo_config
         from companion.vo import VisualOdometry
@@ -105,7 +103,11 @@ class OnboardVo:
         self.vehicle = vehicle
         self.vo = VisualOdometry(camera_pinhole(camera), T[:3, :3], default_vo_config())
         self.writer = KeyframeFolderWriter(mav0, camera.name)
-        self.orb = cv2.ORB_create(nfeatures=extra_orb) if extra_orb > 0 else None
+        # the extra corners are the place-recognition features (groundstation.place.features): the
+        # companion's own ORB (patch 19, 4 levels), as the vocabulary was trained on and as a
+        # ground-station query extracts them; OpenCV's default ORB (patch 31) describes other patches
+        from companion.vo.features import Describer
+        self.orb = Describer(extra_orb) if extra_orb > 0 else None
         n = int(imu_history_s * IMU_RATE_HZ) + 8
         self._imu_t: deque[int] = deque(maxlen=n)
         self._imu_g: deque = deque(maxlen=n)
@@ -154,10 +156,9 @@ class OnboardVo:
             img = image if kf.t_ns == t_ns else (self._ref[1] if self._ref and self._ref[0] == kf.t_ns else None)
             px = desc = None
             if img is not None and self.orb is not None:
-                kps, d = self.orb.detectAndCompute(img, None)
-                if d is not None and len(kps):
-                    px = np.array([k.pt for k in kps], np.float32)
-                    desc = d
+                p_orb, d = self.orb.detect_and_describe(img)
+                if len(p_orb):
+                    px, desc = p_orb, d
             self._pending[kid] = {"t_ns": kf.t_ns, "px": px, "desc": desc, "accel": None,
                                   "cov": res.cov if kf.t_ns == t_ns else None}
         self._next_kf = max(self._next_kf, newest + 1)

@@ -32,10 +32,10 @@ class VehicleRecord:
         return np.array(self.truth, dtype=float).reshape(-1, 8)
 
 
-def write_tum(path: Path, traj: np.ndarray) -> None:
+def write_tum(path: Path, traj: np.ndarray, frame: str = "local NED") -> None:
     """TUM format: `timestamp tx ty tz qx qy qz qw` (what evo reads), from rows t, p, q_wxyz."""
     with open(path, "w") as f:
-        f.write("# timestamp tx ty tz qx qy qz qw  (local NED, metres; body FRD; simulation seconds)\n")
+        f.write(f"# timestamp tx ty tz qx qy qz qw  ({frame}, metres; body FRD; simulation seconds)\n")
         for t, x, y, z, qw, qx, qy, qz in traj:
             f.write(f"{t:.6f} {x:.6f} {y:.6f} {z:.6f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
 

@@ -93,7 +93,7 @@ def _short() -> VisionPath:
     return VisionPath("short", p, 2.5, "12 m east over the apron at 4 m and back (24 m)")
 
 
-VISION_PATHS = {"loops": lambda: _loops(5, 2.5), "short": _short}
+VISION_PATHS = {"loops": lambda: _loops(5, 2.5), "loop": lambda: _loops(1, 2.5), "short": _short}
 
 
 def vision_path(name: str) -> VisionPath:
@@ -256,4 +256,8 @@ def summary_line(r: dict) -> str:
         line += f", scale error {nav['scale_error_final_pct']:+.1f} % (RMS {nav['scale_error_rms_pct']:.1f} %)"
     if "rms_error_m" in r:
         line += f"; tracking (truth vs reference) RMS {100 * r['rms_error_m']:.0f} cm"
+    g = r.get("ground")
+    if g is not None:
+        line += (f"; ground station: {g['sent']} keyframes sent, {g['accepted']} localised, {g['applied']} applied"
+                 f"{'' if g['aligned'] else ' (never aligned to the map)'}, {g['unanswered']} unanswered")
     return line

@@ -201,7 +201,9 @@ def verify_pnp(query_px: np.ndarray, query_desc: np.ndarray, cand_desc: np.ndarr
             f0 = float(camera.f)
             pred = Y[sel, :2] / Y[sel, 2:3] * f0                           # ideal pixels
             xq = camera.undistort(query_px) * f0
-            d2 = ((xq[:, None, :] - pred[None, :, :]) ** 2).sum(axis=2)
+            # squared distances by |a|^2 + |b|^2 - 2 a.b (one matrix product: the (N, M, 2) difference
+            # array took most of a guided query's time)
+            d2 = (xq * xq).sum(axis=1)[:, None] + (pred * pred).sum(axis=1)[None, :] - 2.0 * (xq @ pred.T)
             mask = d2 < search_radius_px ** 2
         m = match_descriptors(query_desc, cand_desc[sel], conf.ratio, conf.max_hamming, mask)
         m[:, 1] = sel[m[:, 1]]

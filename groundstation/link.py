@@ -1,0 +1,727 @@
+"""The ground link: the wire format, the ground station's server and the companion's client.
+
+Every vehicle's companion streams selected VO keyframes (features, descriptors, 3-D points,
+local pose with covariance, IMU metadata, stamped with simulation time) to the ground
+station; the ground station answers each one with a global pose, or a refusal (the paper's
+Fig. 8). The link is lossy by design: nothing that keeps a vehicle airborne waits for it.
+
+Wire format (version 1), little-endian, over a byte stream (TCP):
+
+    offset  size  field
+    0       4     magic b"SFGL"
+    4       1     version = 1
+    5       1     type (MSG_*)
+    6       2     flags = 0 (reserved)
+    8       4     seq: the sender's message counter (uint32, wraps)
+    12      8     t_ns: the sender's simulation time when it sent the message (int64, ns);
+                  POSE: the keyframe's
+    20      4     n: payload length (uint32, at most MAX_PAYLOAD)
+    24      n     payload
+    24+n    4     CRC-32 (zlib's, the IEEE 802.3 polynomial) of bytes 4 .. 24+n
+
+Types and payloads:
+
+    1 HELLO      vehicle -> ground, first on every connection: UTF-8 JSON {"vehicle": "mav1",
+                 "sysid": 1, "camera": {"name", "width", "height", "intrinsics" [fx, fy, cx, cy],
+                 "distortion" [k1, k2, p1, p2], "T_body_cam" (16, row-major)}}
+    2 KEYFRAME   vehicle -> ground: companion.keyframes.KeyframeRecord.to_bytes() (an .npz, no
+                 pickles: format version, shapes and types checked on reading)
+    3 POSE       ground -> vehicle, one per KEYFRAME localised or refused: struct POSE_FORMAT
+                 keyframe_id int64, status uint8 (POSE_*), 3 pad bytes, inliers uint32,
+                 T_map_body 16 float64 (row-major), cov 36 float64 (6x6 of (rotation rad, position
+                 m) of the body in the map frame, row-major), T_map_vo 16 float64 (the similarity
+                 sR|t, row-major, from the vehicle's VO world - the frame of its keyframes'
+                 T_world_cam - into the map frame, the VO scale's correction included; zeros while
+                 unknown); t_ns is the keyframe's
+    4 HEARTBEAT  either way, empty payload: the link is alive (sent every HEARTBEAT_S of wall time)
+
+A receiver resynchronises on the magic after any bad frame; each bad frame is counted by its
+kind (crc, version, type, length, payload), never raised. Queues are bounded and drop their
+oldest entry (counted) when full.
+
+URLs (pymavlink's spelling): `tcpin:HOST:PORT` listens (the ground station), `tcp:HOST:PORT`
+connects (a vehicle). The client reconnects every `retry_s` after the link drops.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import selectors
+import socket
+import struct
+import threading
+import time
+import zlib
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.errors import SflyError
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"SFGL"
+VERSION = 1
+HEADER = struct.Struct("<4sBBHIqI")          # magic, version, type, flags, seq, t_ns, n
+CRC = struct.Struct("<I")
+MAX_PAYLOAD = 4 << 20
+MSG_HELLO, MSG_KEYFRAME, MSG_POSE, MSG_HEARTBEAT = 1, 2, 3, 4
+MSG_NAMES = {MSG_HELLO: "HELLO", MSG_KEYFRAME: "KEYFRAME", MSG_POSE: "POSE", MSG_HEARTBEAT: "HEARTBEAT"}
+POSE_FORMAT = struct.Struct("<qB3xI16d36d16d")
+POSE_ACCEPTED, POSE_REFUSED, POSE_DROPPED = 0, 1, 2     # dropped: the ground station fell behind
+HEARTBEAT_S = 1.0
+
+
+class LinkError(SflyError):
+    """A ground-link URL or message that cannot be used as asked."""
+
+
+@dataclass(frozen=True)
+class Message:
+    type: int
+    seq: int
+    t_ns: int
+    payload: bytes
+
+
+def encode(type_: int, payload: bytes = b"", *, seq: int = 0, t_ns: int = 0) -> bytes:
+    if type_ not in MSG_NAMES:
+        raise LinkError(f"ground link: unknown message type {type_}")
+    if len(payload) > MAX_PAYLOAD:
+        raise LinkError(f"ground link: payload of {len(payload)} bytes, more than {MAX_PAYLOAD}")
+    head = HEADER.pack(MAGIC, VERSION, type_, 0, seq & 0xFFFFFFFF, int(t_ns), len(payload))
+    crc = zlib.crc32(payload, zlib.crc32(head[4:]))
+    return head + payload + CRC.pack(crc)
+
+
+class Parser:
+    """Frames out of a byte stream; bad frames counted in `drops` by kind, never raised."""
+
+    def __init__(self):
+        self._buf = bytearray()
+        self.drops: dict[str, int] = {}
+        self.messages = 0
+
+    def _drop(self, why: str, skip: int) -> None:
+        self.drops[why] = self.drops.get(why, 0) + 1
+        del self._buf[:skip]
+
+    def feed(self, data: bytes) -> list[Message]:
+        self._buf += data
+        out = []
+        buf = self._buf
+        while True:
+            i = buf.find(MAGIC)
+            if i < 0:
+                keep = len(MAGIC) - 1                 # a magic may straddle the next read
+                if len(buf) > keep:
+                    self.drops["bytes"] = self.drops.get("bytes", 0) + len(buf) - keep
+                    del buf[:len(buf) - keep]
+                return out
+            if i:
+                self.drops["bytes"] = self.drops.get("bytes", 0) + i
+                del buf[:i]
+            if len(buf) < HEADER.size:
+                return out
+            _, version, type_, _, seq, t_ns, n = HEADER.unpack_from(buf)
+            if version != VERSION:
+                self._drop("version", 1)
+                continue
+            if n > MAX_PAYLOAD:
+                self._drop("length", 1)
+                continue
+            end = HEADER.size + n + CRC.size
+            if len(buf) < end:
+                return out
+            (crc,) = CRC.unpack_from(buf, HEADER.size + n)
+            if zlib.crc32(memoryview(buf)[4:HEADER.size + n]) != crc:
+                self._drop("crc", 1)
+                continue
+            if type_ not in MSG_NAMES:
+                self._drop("type", end)
+                continue
+            out.append(Message(type_, seq, t_ns, bytes(buf[HEADER.size:HEADER.size + n])))
+            self.messages += 1
+            del buf[:end]
+
+
+# ------------------------------------------------------------------------------- payloads
+
+@dataclass(frozen=True)
+class Hello:
+    vehicle: str
+    sysid: int
+    camera: dict          # name, width, height, intrinsics, distortion, T_body_cam
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({"vehicle": self.vehicle, "sysid": self.sysid, "camera": self.camera}).encode()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Hello:
+        try:
+            d = json.loads(data.decode())
+            cam = d["camera"]
+            for k in ("name", "width", "height", "intrinsics", "distortion", "T_body_cam"):
+                cam[k]
+            if len(cam["intrinsics"]) != 4 or len(cam["T_body_cam"]) != 16:
+                raise ValueError("camera intrinsics need 4 figures and T_body_cam 16")
+            return cls(str(d["vehicle"]), int(d["sysid"]), cam)
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise LinkError(f"HELLO: not a vehicle's hello ({type(exc).__name__}: {exc})") from None
+
+    @staticmethod
+    def camera_dict(info) -> dict:
+        """The HELLO camera of a companion.euroc.CameraInfo (or airframes' CameraSpec via camera_info)."""
+        return {"name": info.name, "width": int(info.width), "height": int(info.height),
+                "intrinsics": [float(x) for x in info.intrinsics], "distortion": [float(x) for x in info.distortion],
+                "T_body_cam": [float(x) for x in np.asarray(info.T_BS, float).reshape(16)]}
+
+
+@dataclass(frozen=True)
+class PoseUpdate:
+    keyframe_id: int
+    t_ns: int
+    status: int
+    inliers: int = 0
+    T_map_body: np.ndarray | None = None       # (4, 4)
+    cov: np.ndarray | None = None              # (6, 6) (rotation, position)
+    T_map_vo: np.ndarray | None = None      # (4, 4) sR|t
+
+    @property
+    def accepted(self) -> bool:
+        return self.status == POSE_ACCEPTED
+
+    def to_bytes(self) -> bytes:
+        z16, z36 = np.zeros(16), np.zeros(36)
+        T = z16 if self.T_map_body is None else np.asarray(self.T_map_body, float).reshape(16)
+        C = z36 if self.cov is None else np.asarray(self.cov, float).reshape(36)
+        S = z16 if self.T_map_vo is None else np.asarray(self.T_map_vo, float).reshape(16)
+        return POSE_FORMAT.pack(int(self.keyframe_id), int(self.status), int(self.inliers), *T, *C, *S)
+
+    @classmethod
+    def from_message(cls, m: Message) -> PoseUpdate:
+        if len(m.payload) != POSE_FORMAT.size:
+            raise LinkError(f"POSE: {len(m.payload)} bytes, expected {POSE_FORMAT.size}")
+        v = POSE_FORMAT.unpack(m.payload)
+        kid, status, inliers = v[0], v[1], v[2]
+        if status not in (POSE_ACCEPTED, POSE_REFUSED, POSE_DROPPED):
+            raise LinkError(f"POSE: unknown status {status}")
+        T = np.array(v[3:19]).reshape(4, 4)
+        C = np.array(v[19:55]).reshape(6, 6)
+        S = np.array(v[55:71]).reshape(4, 4)
+        ok = status == POSE_ACCEPTED
+        return cls(kid, m.t_ns, status, inliers, T if ok else None, C if ok else None, S if S[3, 3] == 1.0 else None)
+
+
+# ------------------------------------------------------------------------------- URLs
+
+def parse_url(url: str, *, listen: bool) -> tuple[str, int]:
+    """(host, port) of `tcpin:HOST:PORT` (listen) or `tcp:HOST:PORT` (connect)."""
+    want = "tcpin" if listen else "tcp"
+    parts = url.split(":")
+    if len(parts) != 3 or parts[0] != want:
+        raise LinkError(f"ground link URL {url!r}: expected {want}:HOST:PORT")
+    try:
+        port = int(parts[2])
+    except ValueError:
+        raise LinkError(f"ground link URL {url!r}: port {parts[2]!r} is not a number") from None
+    if not (0 if listen else 1) <= port < 65536:       # listening on port 0: the OS picks one
+        raise LinkError(f"ground link URL {url!r}: port {port} out of range")
+    return parts[1], port
+
+
+class DropQueue:
+    """A bounded FIFO that drops its oldest entry when full, and counts what it dropped."""
+
+    def __init__(self, maxlen: int):
+        self._q: deque = deque()
+        self.maxlen = int(maxlen)
+        self.dropped = 0
+        self._lock = threading.Lock()
+
+    def put(self, item) -> None:
+        with self._lock:
+            if len(self._q) >= self.maxlen:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append(item)
+
+    def get(self):
+        with self._lock:
+            return self._q.popleft() if self._q else None
+
+    def drain(self) -> list:
+        with self._lock:
+            out = list(self._q)
+            self._q.clear()
+            return out
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+# ------------------------------------------------------------------------------- connections
+
+class _Conn:
+    """One TCP connection's byte buffers (non-blocking socket, driven by a selector thread)."""
+
+    def __init__(self, sock: socket.socket, max_out: int = 64):
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock = sock
+        self.parser = Parser()
+        self.out: DropQueue = DropQueue(max_out)     # whole frames waiting to be written
+        self._pending = b""                          # the frame being written
+        self.seq = 0
+        self.closed = False
+
+    def send(self, type_: int, payload: bytes = b"", t_ns: int = 0) -> None:
+        self.out.put(encode(type_, payload, seq=self.seq, t_ns=t_ns))
+        self.seq += 1
+
+    def want_write(self) -> bool:
+        return bool(self._pending) or len(self.out) > 0
+
+    def flush(self) -> None:
+        while True:
+            if not self._pending:
+                nxt = self.out.get()
+                if nxt is None:
+                    return
+                self._pending = nxt
+            try:
+                n = self.sock.send(self._pending)
+            except (BlockingIOError, InterruptedError):
+                return
+            self._pending = self._pending[n:]
+
+    def read(self) -> list[Message]:
+        try:
+            data = self.sock.recv(1 << 16)
+        except (BlockingIOError, InterruptedError):
+            return []
+        if not data:
+            raise ConnectionResetError("closed by the peer")
+        return self.parser.feed(data)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+
+
+# ------------------------------------------------------------------------------- the vehicle's side
+
+@dataclass
+class ClientStats:
+    connects: int = 0
+    disconnects: int = 0
+    keyframes_sent: int = 0
+    poses_received: int = 0
+    bad_poses: int = 0
+    parser_drops: dict = field(default_factory=dict)
+    send_dropped: int = 0
+    receive_dropped: int = 0
+
+
+class GroundLinkClient:
+    """A vehicle's end of the ground link (`tcp:HOST:PORT`): a thread that connects (and
+    reconnects every `retry_s` after the link drops), says HELLO, sends the keyframes queued with
+    `send_keyframe` (a bounded queue, the oldest dropped), and queues the POSE answers for
+    `poses()`. Never blocks the caller; never raises after construction (a bad URL raises)."""
+
+    def __init__(self, url: str, hello: Hello, *, queue: int = 4, retry_s: float = 0.5):
+        self.host, self.port = parse_url(url, listen=False)
+        self.url = url
+        self.hello = hello
+        self.retry_s = float(retry_s)
+        self.clock_ns = 0
+        self._out = DropQueue(queue)
+        self._in = DropQueue(64)
+        self.stats = ClientStats()
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._cut = threading.Event()          # tests and the fault injector: drop the link now
+        self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, None)
+        self._thread = threading.Thread(target=self._run, name=f"ground-link-{hello.vehicle}", daemon=True)
+        self._thread.start()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        return self._connected.wait(timeout_s)
+
+    def set_time(self, t_ns: int) -> None:
+        """The vehicle's simulation time now (HELLO and HEARTBEAT carry it)."""
+        self.clock_ns = max(self.clock_ns, int(t_ns))
+
+    def send_keyframe(self, record, now_ns: int | None = None) -> None:
+        """Queue a KeyframeRecord (or raw payload bytes), stamped with the vehicle's time now
+        (default: the record's own time)."""
+        if isinstance(record, (bytes, bytearray)):
+            t_ns, data = (self.clock_ns if now_ns is None else now_ns), bytes(record)
+        else:
+            t_ns, data = (record.t_ns if now_ns is None else now_ns), record.to_bytes()
+        self.set_time(t_ns)
+        self._out.put((int(t_ns), data))
+        self._wake()
+
+    def poses(self) -> list[PoseUpdate]:
+        return self._in.drain()
+
+    def cut(self) -> None:
+        """Drop the connection now (it reconnects after retry_s)."""
+        self._cut.set()
+        self._wake()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake()
+        self._thread.join(timeout=5.0)
+        for s in (self._wake_r, self._wake_w):
+            s.close()
+        self._sel.close()
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        conn: _Conn | None = None
+        next_try = 0.0
+        last_beat = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if conn is None and now >= next_try:
+                try:
+                    s = socket.create_connection((self.host, self.port), timeout=1.0)
+                    conn = _Conn(s)
+                    self._sel.register(s, selectors.EVENT_READ, conn)
+                    conn.send(MSG_HELLO, self.hello.to_bytes(), self.clock_ns)
+                    self.stats.connects += 1
+                    self._connected.set()
+                    log.info("ground link %s connected", self.url)
+                except OSError:
+                    conn = None
+                    next_try = now + self.retry_s
+            if conn is not None:
+                while (item := self._out.get()) is not None:
+                    conn.send(MSG_KEYFRAME, item[1], item[0])
+                    self.stats.keyframes_sent += 1
+                if now - last_beat >= HEARTBEAT_S:
+                    conn.send(MSG_HEARTBEAT, b"", self.clock_ns)
+                    last_beat = now
+                self._sel.modify(conn.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.want_write() else 0),
+                                 conn)
+            timeout = 0.1 if conn is not None else max(0.01, next_try - time.monotonic())
+            try:
+                events = self._sel.select(min(timeout, 0.25))
+                if self._cut.is_set():
+                    self._cut.clear()
+                    raise ConnectionResetError("cut")
+                for key, mask in events:
+                    if key.data is None:
+                        try:
+                            self._wake_r.recv(4096)
+                        except (BlockingIOError, OSError):
+                            pass
+                        continue
+                    if mask & selectors.EVENT_READ:
+                        for m in conn.read():
+                            self._on_message(m)
+                    if mask & selectors.EVENT_WRITE:
+                        conn.flush()
+                if conn is not None and conn.want_write():
+                    conn.flush()
+            except (ConnectionError, OSError) as exc:
+                if conn is not None:
+                    log.info("ground link %s lost (%s); retrying every %.1f s", self.url, exc, self.retry_s)
+                    self._drop(conn)
+                    conn = None
+                    next_try = time.monotonic() + self.retry_s
+        if conn is not None:
+            self._drop(conn)
+
+    def _drop(self, conn: _Conn) -> None:
+        try:
+            self._sel.unregister(conn.sock)
+        except (KeyError, ValueError):
+            pass
+        for k, v in conn.parser.drops.items():
+            self.stats.parser_drops[k] = self.stats.parser_drops.get(k, 0) + v
+        self.stats.send_dropped += conn.out.dropped
+        conn.close()
+        self._connected.clear()
+        self.stats.disconnects += 1
+
+    def _on_message(self, m: Message) -> None:
+        if m.type != MSG_POSE:
+            return                                   # heartbeats; anything else from a ground station: ignored
+        try:
+            p = PoseUpdate.from_message(m)
+        except LinkError:
+            self.stats.bad_poses += 1
+            return
+        self.stats.poses_received += 1
+        self._in.put(p)
+        self.stats.receive_dropped = self._in.dropped
+
+    def summary(self) -> dict:
+        s = self.stats
+        return {"url": self.url, "connects": s.connects, "disconnects": s.disconnects,
+                "keyframes_sent": s.keyframes_sent, "keyframes_dropped": self._out.dropped + s.send_dropped,
+                "poses_received": s.poses_received, "bad_poses": s.bad_poses, "parser_drops": dict(s.parser_drops)}
+
+
+# ------------------------------------------------------------------------------- the ground station's side
+
+@dataclass
+class ServerStats:
+    connections: int = 0
+    hellos: int = 0
+    keyframes: int = 0
+    bad_hellos: int = 0
+    bad_keyframes: int = 0
+    unknown_vehicle: int = 0          # a KEYFRAME before any HELLO on its connection, or naming another vehicle
+    future_keyframes: int = 0         # stamped later than the vehicle's own clock when it sent it
+    stale_keyframes: int = 0          # older than the vehicle's newest (out of order)
+    dropped_behind: int = 0           # queued keyframes dropped because the localiser fell behind
+    parser_drops: dict = field(default_factory=dict)
+
+
+class GroundServer:
+    """The ground station's end (`tcpin:HOST:PORT`): a selector thread that accepts vehicles,
+    reads their HELLO and KEYFRAME messages into one bounded queue per vehicle (the oldest
+    dropped and counted when the localiser falls behind), and a worker thread that hands the
+    keyframes, vehicles in turn, to `handle(hello, record) -> PoseUpdate | None` and sends the
+    answer back on that vehicle's current connection. A vehicle that reconnects (HELLO with the
+    same name) takes its new connection; its queue and state stay. Bad input is counted in
+    `stats`, never raised; the other vehicles are served on."""
+
+    def __init__(self, url: str, handle: Callable, *, queue: int = 2, max_future_s: float = 0.5):
+        host, port = parse_url(url, listen=True)
+        self.handle = handle
+        self.max_future_ns = int(max_future_s * 1e9)
+        self._lsock = socket.create_server((host, port), reuse_port=False)
+        self._lsock.setblocking(False)
+        self.address = self._lsock.getsockname()[:2]
+        self.stats = ServerStats()
+        self._queue_len = queue
+        self._queues: dict[str, DropQueue] = {}
+        self._hello: dict[str, Hello] = {}
+        self._conn_of: dict[str, _Conn] = {}
+        self._newest: dict[str, int] = {}
+        self._clock: dict[str, int] = {}          # each vehicle's simulation time, from its messages
+        self._lock = threading.Lock()
+        self._work = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._lsock, selectors.EVENT_READ, "listen")
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._conns: dict[_Conn, str | None] = {}
+        self.answered: dict[str, int] = {}
+        self._io = threading.Thread(target=self._io_loop, name="ground-server-io", daemon=True)
+        self._worker = threading.Thread(target=self._work_loop, name="ground-server-localiser", daemon=True)
+        self._io.start()
+        self._worker.start()
+
+    @property
+    def url(self) -> str:
+        return f"tcp:{self.address[0]}:{self.address[1]}"
+
+    def vehicles(self) -> list[str]:
+        with self._lock:
+            return list(self._hello)
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._work:
+            self._work.notify_all()
+        self._wake()
+        self._io.join(timeout=5.0)
+        self._worker.join(timeout=30.0)
+        for c in list(self._conns):
+            c.close()
+        self._lsock.close()
+        for s in (self._wake_r, self._wake_w):
+            s.close()
+        self._sel.close()
+
+    def __enter__(self) -> GroundServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass
+
+    # ---- the selector thread
+
+    def _io_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                for c in self._conns:
+                    if not c.closed:
+                        self._sel.modify(c.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if c.want_write() else 0), c)
+            for key, mask in self._sel.select(0.25):
+                if key.data == "listen":
+                    try:
+                        s, _ = self._lsock.accept()
+                    except OSError:
+                        continue
+                    c = _Conn(s)
+                    with self._lock:
+                        self._conns[c] = None
+                        self._sel.register(s, selectors.EVENT_READ, c)
+                    self.stats.connections += 1
+                    continue
+                if key.data == "wake":
+                    try:
+                        self._wake_r.recv(4096)
+                    except OSError:
+                        pass
+                    continue
+                c = key.data
+                try:
+                    if mask & selectors.EVENT_READ:
+                        for m in c.read():
+                            self._on_message(c, m)
+                    if mask & selectors.EVENT_WRITE:
+                        with self._lock:
+                            c.flush()
+                except (ConnectionError, OSError):
+                    self._close_conn(c)
+
+    def _close_conn(self, c: _Conn) -> None:
+        with self._lock:
+            name = self._conns.pop(c, None)
+            try:
+                self._sel.unregister(c.sock)
+            except (KeyError, ValueError):
+                pass
+            for k, v in c.parser.drops.items():
+                self.stats.parser_drops[k] = self.stats.parser_drops.get(k, 0) + v
+            if name is not None and self._conn_of.get(name) is c:
+                del self._conn_of[name]
+        c.close()
+
+    def _on_message(self, c: _Conn, m: Message) -> None:
+        from companion.keyframes import KeyframeError, KeyframeRecord
+        if m.type == MSG_HELLO:
+            try:
+                h = Hello.from_bytes(m.payload)
+            except LinkError as exc:
+                self.stats.bad_hellos += 1
+                log.warning("ground station: %s", exc)
+                return
+            with self._lock:
+                self._conns[c] = h.vehicle
+                self._conn_of[h.vehicle] = c
+                self._hello[h.vehicle] = h
+                self._queues.setdefault(h.vehicle, DropQueue(self._queue_len))
+                self._clock[h.vehicle] = max(self._clock.get(h.vehicle, 0), m.t_ns)
+            self.stats.hellos += 1
+            return
+        name = self._conns.get(c)
+        if m.type == MSG_HEARTBEAT:
+            if name is not None:
+                self._clock[name] = max(self._clock.get(name, 0), m.t_ns)
+            return
+        if m.type != MSG_KEYFRAME:
+            self.stats.parser_drops["unexpected"] = self.stats.parser_drops.get("unexpected", 0) + 1
+            return
+        if name is None:
+            self.stats.unknown_vehicle += 1
+            return
+        try:
+            rec = KeyframeRecord.from_bytes(m.payload)
+        except KeyframeError:
+            self.stats.bad_keyframes += 1
+            return
+        if rec.vehicle != name:
+            self.stats.unknown_vehicle += 1
+            return
+        clock = max(self._clock.get(name, 0), m.t_ns)
+        if rec.t_ns > clock + self.max_future_ns:
+            self.stats.future_keyframes += 1          # later than the vehicle's own clock when it sent it
+            return
+        self._clock[name] = clock
+        newest = self._newest.get(name)
+        if newest is not None and rec.t_ns <= newest:
+            self.stats.stale_keyframes += 1
+            return
+        self._newest[name] = rec.t_ns
+        self.stats.keyframes += 1
+        with self._work:
+            q = self._queues[name]
+            before = q.dropped
+            q.put(rec)
+            self.stats.dropped_behind += q.dropped - before
+            self._work.notify()
+
+    # ---- the localiser's thread
+
+    def _next(self):
+        """The next keyframe, vehicles in turn (round robin over those with work)."""
+        names = sorted(self._queues)
+        if not names:
+            return None
+        start = getattr(self, "_rr", 0)
+        for i in range(len(names)):
+            name = names[(start + i) % len(names)]
+            rec = self._queues[name].get()
+            if rec is not None:
+                self._rr = (start + i + 1) % len(names)
+                return name, rec
+        return None
+
+    def _work_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._work:
+                item = self._next()
+                while item is None and not self._stop.is_set():
+                    self._work.wait(0.25)
+                    item = self._next()
+                if item is None:
+                    return
+                hello = self._hello[item[0]]
+            name, rec = item
+            try:
+                ans = self.handle(hello, rec)
+            except SflyError as exc:
+                log.warning("ground station: %s keyframe %d: %s", name, rec.id, exc)
+                ans = PoseUpdate(rec.id, rec.t_ns, POSE_REFUSED)
+            if ans is None:
+                continue
+            with self._lock:
+                c = self._conn_of.get(name)
+                if c is not None and not c.closed:
+                    c.send(MSG_POSE, ans.to_bytes(), ans.t_ns)
+                    self.answered[name] = self.answered.get(name, 0) + 1
+            self._wake()
+
+    def summary(self) -> dict:
+        s = self.stats
+        return {"connections": s.connections, "vehicles": sorted(self._hello), "keyframes": s.keyframes,
+                "answered": dict(self.answered), "dropped_behind": s.dropped_behind, "bad_hellos": s.bad_hellos,
+                "bad_keyframes": s.bad_keyframes, "unknown_vehicle": s.unknown_vehicle,
+                "future_keyframes": s.future_keyframes, "stale_keyframes": s.stale_keyframes,
+                "parser_drops": dict(s.parser_drops)}

@@ -1,0 +1,87 @@
+"""Global localisation in flight (companion/ground_nav.py, paper Fig. 8): a vision-only flight
+(JSBSim, the FCU, the companion's VO and filter) whose companion streams keyframes over a real
+TCP link to the ground station (tools/groundstation.py) holding the mapper's map of the short
+team survey (tests/conftest.py team_map). The vehicle starts in its own local frame: it is
+brought into the map's, its filter takes the global poses, and the link is cut in flight and
+comes back while the vehicle flies on."""
+import math
+
+import numpy as np
+import pytest
+
+from tools.fly import FlyOptions, run_flight
+
+
+def _map_to_world(map_dir, recording):
+    from groundstation.keyframes import load_vehicle
+    from groundstation.mapping.truth import true_body_poses, umeyama
+    from tools.recorder import read_tum
+    P, Q = [], []
+    for k in (1, 2, 3):
+        tum = read_tum(map_dir / "keyframes" / f"mav{k}.tum")
+        truth = true_body_poses(load_vehicle(recording / f"mav{k}"), np.round(tum[:, 0] * 1e9).astype(np.int64))
+        P.append(tum[:, 1:4])
+        Q.append(truth[:, :3, 3])
+    return umeyama(np.concatenate(P), np.concatenate(Q))
+
+
+@pytest.fixture(scope="module")
+def cut_flight(team_map, team_recording, tmp_path_factory):
+    """The short vision path with the ground station up, down from 14 s to 20 s of flight, up again."""
+    from tools.groundstation import GroundStation
+    out_map, r = team_map
+    assert r.returncode == 0, r.stderr[-2000:]
+    gs = {"s": GroundStation(out_map, "tcpin:127.0.0.1:0")}
+    port = gs["s"].server.address[1]
+    events = []
+
+    def on_step(t_s):
+        if gs["s"] is not None and 14.0 <= t_s < 20.0:
+            gs["s"].close()
+            gs["s"] = None
+            events.append(("down", t_s))
+        elif gs["s"] is None and t_s >= 20.0:
+            gs["s"] = GroundStation(out_map, f"tcpin:127.0.0.1:{port}")
+            events.append(("up", t_s))
+
+    out = tmp_path_factory.mktemp("groundflight")
+    try:
+        f = run_flight(out, FlyOptions(nav="vision", trajectory="short", ground_url=f"tcp:127.0.0.1:{port}"),
+                       on_step=on_step)
+    finally:
+        if gs["s"] is not None:
+            gs["s"].close()
+    return f, out, events, _map_to_world(out_map, team_recording)
+
+
+def test_the_vehicle_is_brought_into_the_map_frame(cut_flight):
+    f, out, events, align = cut_flight
+    g = f.results["ground"]
+    assert f.results["landed"]
+    assert g["sent"] >= 15 and g["accepted"] >= 8 and g["aligned"], g
+    assert g["applied"] >= 3 and g["rejected_by_filter"] == 0, g
+    ground = f.nav_node.ground
+    # the estimate in the map frame, taken to the world by the map's alignment, against the truth
+    R, t, s = align
+    rows = ground.map_rows()
+    truth = f.truth
+    late = rows[rows[:, 0] > rows[0, 0] + 2.0]
+    p_world = s * late[:, 1:4] @ R.T + t
+    idx = np.clip(np.searchsorted(truth[:, 0], late[:, 0]), 0, len(truth) - 1)
+    err = np.linalg.norm(p_world - truth[idx, 1:4], axis=1)
+    print(f"\nglobal estimate vs truth: RMS {np.sqrt(np.mean(err ** 2)) * 100:.1f} cm, max {err.max() * 100:.1f} cm; {g}")
+    assert np.sqrt(np.mean(err ** 2)) < 0.15 and err.max() < 0.35
+    assert (out / "estimate_map.tum").is_file()
+
+
+def test_the_link_cut_in_flight_and_resumed(cut_flight):
+    f, out, events, _ = cut_flight
+    g = f.results["ground"]
+    assert [e for e, _ in events] == ["down", "up"]
+    assert g["link"]["disconnects"] >= 1 and g["link"]["connects"] >= 2, g
+    assert g["unanswered"] >= 1                                 # keyframes sent into the cut
+    ground = f.nav_node.ground
+    t_up = events[1][1]
+    after = [t for t, _, applied in ground.fix_rows if applied and t > t_up]
+    assert after, "no global pose applied after the link came back"
+    assert f.results["landed"]

@@ -1,0 +1,246 @@
+"""The ground link (groundstation/link.py): wire format, bad frames counted, a real TCP server and
+clients on loopback, reconnection after a cut, bounded queues, bad input the server survives."""
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from groundstation.link import (MAGIC, MSG_HEARTBEAT, MSG_HELLO, MSG_KEYFRAME, MSG_POSE, POSE_ACCEPTED, POSE_REFUSED,
+                                DropQueue, GroundLinkClient, GroundServer, Hello, LinkError, Message, Parser,
+                                PoseUpdate, encode, parse_url)
+from tests.test_keyframes import record
+
+CAM = {"name": "cam0", "width": 752, "height": 480, "intrinsics": [450.0, 450.0, 376.0, 240.0],
+       "distortion": [0.0, 0.0, 0.0, 0.0], "T_body_cam": list(np.eye(4).reshape(16))}
+
+
+def kf(vehicle="mav1", i=1, **kw):
+    return record(i=i, vehicle=vehicle, t_ns=1_000_000_000 * i, **kw)
+
+
+def wait_for(cond, timeout_s=10.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+# ----------------------------------------------------------------------------------------- wire format
+
+def test_frames_round_trip_in_pieces():
+    frames = [encode(MSG_HELLO, b'{"x": 1}', seq=1, t_ns=5), encode(MSG_HEARTBEAT, seq=2, t_ns=-7),
+              encode(MSG_KEYFRAME, kf().to_bytes(), seq=3, t_ns=10**9)]
+    data = b"".join(frames)
+    p = Parser()
+    out = []
+    for i in range(0, len(data), 7):                 # a stream cut anywhere
+        out += p.feed(data[i:i + 7])
+    assert [(m.type, m.seq, m.t_ns) for m in out] == [(MSG_HELLO, 1, 5), (MSG_HEARTBEAT, 2, -7), (MSG_KEYFRAME, 3, 10**9)]
+    assert out[2].payload == kf().to_bytes() and p.drops == {}
+
+
+def test_bad_frames_are_counted_and_the_stream_resynchronises():
+    good = encode(MSG_HEARTBEAT, seq=9)
+    flipped = bytearray(encode(MSG_HELLO, b"hello there", seq=1))
+    flipped[30] ^= 0x40                               # a bit in the payload: the CRC catches it
+    version = bytearray(encode(MSG_HEARTBEAT))
+    version[4] = 7
+    huge = bytearray(encode(MSG_HEARTBEAT))
+    huge[20:24] = (100 << 20).to_bytes(4, "little")
+    unknown = bytearray(MAGIC + encode(MSG_HEARTBEAT)[4:])
+    unknown[5] = 99                                   # a type nobody knows, CRC made right
+    import zlib
+    unknown[-4:] = zlib.crc32(bytes(unknown[4:-4])).to_bytes(4, "little")
+    p = Parser()
+    msgs = p.feed(b"garbage" + bytes(flipped) + good + bytes(version) + good + bytes(huge) + good + bytes(unknown) + good)
+    assert [m.seq for m in msgs] == [9, 9, 9, 9]
+    assert p.drops["crc"] == 1 and p.drops["version"] == 1 and p.drops["length"] == 1 and p.drops["type"] == 1
+    assert p.drops["bytes"] > 0
+
+
+def test_truncated_frame_waits_then_completes():
+    data = encode(MSG_HELLO, b"x" * 100)
+    p = Parser()
+    assert p.feed(data[:50]) == [] and p.drops == {}
+    assert len(p.feed(data[50:])) == 1
+
+
+def test_pose_payload_round_trip_and_refusals():
+    T = np.eye(4)
+    T[:3, 3] = (1, 2, -3)
+    S = np.eye(4) * 1.5
+    S[3, 3] = 1
+    p = PoseUpdate(42, 10**9, POSE_ACCEPTED, 77, T, np.eye(6) * 1e-4, S)
+    m = Message(MSG_POSE, 0, 10**9, p.to_bytes())
+    q = PoseUpdate.from_message(m)
+    assert q.accepted and q.keyframe_id == 42 and q.inliers == 77
+    np.testing.assert_array_equal(q.T_map_body, T)
+    np.testing.assert_array_equal(q.T_map_vo, S)
+    r = PoseUpdate.from_message(Message(MSG_POSE, 0, 5, PoseUpdate(1, 5, POSE_REFUSED).to_bytes()))
+    assert not r.accepted and r.T_map_body is None and r.T_map_vo is None
+    with pytest.raises(LinkError, match="bytes, expected"):
+        PoseUpdate.from_message(Message(MSG_POSE, 0, 0, b"short"))
+
+
+@pytest.mark.parametrize("url, listen, says", [
+    ("udp:127.0.0.1:5000", False, "expected tcp:HOST:PORT"),
+    ("tcp:127.0.0.1", False, "expected tcp:HOST:PORT"),
+    ("tcp:127.0.0.1:abc", False, "not a number"),
+    ("tcp:127.0.0.1:70000", False, "out of range"),
+    ("tcp:127.0.0.1:5000", True, "expected tcpin:HOST:PORT"),
+])
+def test_bad_urls_are_one_line_errors(url, listen, says):
+    with pytest.raises(LinkError, match=says) as e:
+        parse_url(url, listen=listen)
+    assert "\n" not in str(e.value)
+
+
+def test_hello_refuses_what_is_not_a_hello():
+    assert Hello.from_bytes(Hello("mav1", 1, CAM).to_bytes()).camera["width"] == 752
+    for bad in (b"\xff\xfe", b"[]", b'{"vehicle": "mav1"}', b'{"vehicle": "a", "sysid": 1, "camera": {"name": 1}}'):
+        with pytest.raises(LinkError, match="HELLO"):
+            Hello.from_bytes(bad)
+
+
+def test_drop_queue_drops_the_oldest_and_counts():
+    q = DropQueue(3)
+    for i in range(5):
+        q.put(i)
+    assert q.dropped == 2 and q.drain() == [2, 3, 4]
+
+
+# ----------------------------------------------------------------------------------------- over TCP
+
+class Echo:
+    """A ground station's handler that answers every keyframe with a pose made of its id."""
+
+    def __init__(self, delay_s=0.0):
+        self.seen = []
+        self.delay_s = delay_s
+
+    def __call__(self, hello, rec):
+        self.seen.append((hello.vehicle, rec.id))
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if rec.id % 5 == 0:
+            return PoseUpdate(rec.id, rec.t_ns, POSE_REFUSED)
+        T = np.eye(4)
+        T[0, 3] = rec.id
+        return PoseUpdate(rec.id, rec.t_ns, POSE_ACCEPTED, 50, T, np.eye(6), np.eye(4))
+
+
+@pytest.fixture
+def server():
+    s = GroundServer("tcpin:127.0.0.1:0", Echo())
+    yield s
+    s.close()
+
+
+def test_vehicles_get_their_own_answers(server):
+    clients = [GroundLinkClient(server.url, Hello(f"mav{k}", k, CAM)) for k in (1, 2)]
+    try:
+        assert all(c.wait_connected(10) for c in clients)
+        for i in range(1, 4):
+            for k, c in enumerate(clients, 1):
+                c.send_keyframe(kf(f"mav{k}", i))
+            time.sleep(0.05)
+        got = {k: [] for k in (1, 2)}
+        assert wait_for(lambda: all(len(got[k]) >= 3 for k in got if got[k].extend(clients[k - 1].poses()) or True))
+        for k in (1, 2):
+            assert [p.keyframe_id for p in got[k]] == [1, 2, 3]
+            assert all(p.accepted and p.T_map_body[0, 3] == p.keyframe_id for p in got[k])
+        assert sorted(server.vehicles()) == ["mav1", "mav2"]
+    finally:
+        for c in clients:
+            c.close()
+
+
+def test_the_link_cut_and_resumed(server):
+    c = GroundLinkClient(server.url, Hello("mav1", 1, CAM), retry_s=0.2)
+    try:
+        assert c.wait_connected(10)
+        c.send_keyframe(kf(i=1))
+        assert wait_for(lambda: c.stats.poses_received == 1)
+        c.cut()
+        assert wait_for(lambda: c.stats.disconnects == 1)
+        assert wait_for(lambda: c.connected)            # back after retry_s
+        c.send_keyframe(kf(i=2))
+        assert wait_for(lambda: c.stats.poses_received == 2)
+        assert c.stats.connects == 2 and server.stats.hellos == 2
+        assert [p.keyframe_id for p in c.poses()] == [1, 2]
+    finally:
+        c.close()
+
+
+def test_no_ground_station_never_blocks_the_vehicle(free_tcp_port):
+    c = GroundLinkClient(f"tcp:127.0.0.1:{free_tcp_port}", Hello("mav1", 1, CAM), queue=3, retry_s=0.1)
+    try:
+        t0 = time.monotonic()
+        for i in range(1, 11):
+            c.send_keyframe(kf(i=i))
+        assert time.monotonic() - t0 < 1.0 and c.poses() == [] and not c.connected
+        assert wait_for(lambda: c.summary()["keyframes_dropped"] == 7)     # the queue keeps the newest 3
+        s = GroundServer(f"tcpin:127.0.0.1:{free_tcp_port}", Echo())      # the ground station comes up later
+        try:
+            assert wait_for(lambda: c.stats.poses_received == 3)
+            assert [p.keyframe_id for p in c.poses()] == [8, 9, 10]
+        finally:
+            s.close()
+    finally:
+        c.close()
+
+
+def test_a_slow_localiser_drops_the_oldest_keyframes():
+    s = GroundServer("tcpin:127.0.0.1:0", Echo(delay_s=0.3), queue=2)
+    c = GroundLinkClient(s.url, Hello("mav1", 1, CAM), queue=50)
+    try:
+        assert c.wait_connected(10)
+        for i in range(1, 11):
+            c.send_keyframe(kf(i=i))
+        assert wait_for(lambda: s.stats.keyframes == 10)
+        assert wait_for(lambda: len(s.handle.seen) + s.stats.dropped_behind == 10, 20)
+        assert s.stats.dropped_behind >= 5 and s.handle.seen[-1] == ("mav1", 10)
+    finally:
+        c.close()
+        s.close()
+
+
+def test_bad_input_is_counted_and_the_others_are_served(server):
+    good = GroundLinkClient(server.url, Hello("mav2", 2, CAM))
+    raw = socket.create_connection(server.address, timeout=5)
+    try:
+        assert good.wait_connected(10)
+        raw.sendall(encode(MSG_KEYFRAME, kf("mav9", 1).to_bytes(), t_ns=10**9))       # no HELLO yet: unknown
+        raw.sendall(encode(MSG_HELLO, b"not json"))                                       # bad hello
+        raw.sendall(encode(MSG_HELLO, Hello("mav3", 3, CAM).to_bytes(), t_ns=10**9))
+        raw.sendall(encode(MSG_KEYFRAME, kf("mav7", 2).to_bytes(), t_ns=2 * 10**9))       # another vehicle's name
+        raw.sendall(encode(MSG_KEYFRAME, b"PK\x03\x04 not an npz", t_ns=2 * 10**9))       # corrupt record
+        raw.sendall(encode(MSG_KEYFRAME, kf("mav3", 60).to_bytes(), t_ns=3 * 10**9))      # 57 s in its future
+        frame = bytearray(encode(MSG_KEYFRAME, kf("mav3", 4).to_bytes(), t_ns=4 * 10**9))
+        raw.sendall(bytes(frame[:len(frame) // 2]) + b"\x00" * 40)                        # truncated, then noise
+        raw.sendall(encode(MSG_KEYFRAME, kf("mav3", 6).to_bytes(), t_ns=6 * 10**9))       # a good one
+        raw.sendall(encode(MSG_KEYFRAME, kf("mav3", 3).to_bytes(), t_ns=6 * 10**9))       # older than the last
+        good.send_keyframe(kf("mav2", 1))
+        assert wait_for(lambda: good.stats.poses_received == 1)
+        st = server.stats
+        assert wait_for(lambda: ("mav3", 6) in server.handle.seen)
+        assert st.unknown_vehicle == 2 and st.bad_hellos == 1 and st.bad_keyframes == 1
+        assert st.future_keyframes == 1 and st.stale_keyframes == 1
+        raw.settimeout(5)
+        p = Parser()
+        msgs = []
+        assert wait_for(lambda: msgs.extend(m for m in p.feed(raw.recv(65536)) if m.type == MSG_POSE) or msgs)
+        assert PoseUpdate.from_message(msgs[0]).keyframe_id == 6
+    finally:
+        raw.close()
+        good.close()
+
+
+@pytest.fixture
+def free_tcp_port():
+    from tests.conftest import free_port
+    return free_port(socket.SOCK_STREAM)

@@ -263,7 +263,7 @@ def test_team_map_files_are_readable(team_map):
     mesh = trimesh.load(out / "mesh.obj", force="mesh")
     assert len(mesh.faces) > 10_000
     for name in ("fig17_posegraphs.png", "fig18_merged.png", "fig19_heightmap.png", "fig10_top.png",
-                 "fig10_side.png", "heightmap.png", "mesh.png"):
+                 "fig10_side.png", "heightmap.png", "texture.png"):
         assert (out / name).stat().st_size > 10_000, name
     listing = rerun_verify_and_list(out / "map.rrd")
     assert "map/mesh" in listing and "map/landmarks" in listing

@@ -336,7 +336,7 @@ def test_offboard_position_setpoints_are_followed():
     (["--trajectory", "{missing}"], "not found"),
     (["--nav", "gps"], "--nav gps: unknown"),
     (["--controller", "lqr"], "--controller lqr: unknown"),
-    (["--nav", "vision", "--trajectory", "circle"], "known with --nav vision: loops, short, figure8"),
+    (["--nav", "vision", "--trajectory", "circle"], "known with --nav vision: loops, loop, short, figure8"),
     (["--seed", "-1"], "seed = -1: must be an integer >= 0"),
 ])
 def test_sfly_fly_bad_input_is_one_line_and_exit_1(tmp_path, args, message):

@@ -20,7 +20,8 @@
 - scale: the map's place index grown to 10,000 images (synthetic images whose words follow the
   vocabulary's document frequencies) and the in-sequence queries run again;
 - in flight (`--flight loop`): three vision-only flights at once (tools.fly, each in a process
-  of its own) streaming keyframes at 1 Hz to one ground station in this process, their global
+  of its own: one lap round the equipment hall, a figure of eight over the pad, the short path
+  over the apron) streaming keyframes at 1 Hz to one ground station in this process, their global
   estimate (the filter's, through its local-to-map transform) against the truth, and a fourth
   flight without the ground link for the drift without global updates.
 
@@ -341,9 +342,6 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 # ------------------------------------------------------------------------------- in flight
 
@@ -357,7 +355,8 @@ def _flight_job(args):
                                          ground_name=name, tlog=False))
     rows = f.nav_node.ground.map_rows() if f.nav_node.ground is not None else np.zeros((0, 8))
     est = np.array([(r.t_s, *r.p_ned_m) for r in f.nav_node.rows], float).reshape(-1, 4)
-    res = {k: v for k, v in f.results.items() if k in ("navigation", "ground", "landed", "wall_time_s", "sim_time_s")}
+    res = {k: v for k, v in f.results.items()
+           if k in ("navigation", "ground", "landed", "wall_time_s", "sim_time_s", "trajectory")}
     return name, res, rows, est, f.truth
 
 
@@ -370,7 +369,9 @@ def in_flight(map_dir: Path, data: Path, vehicles: int = 3, trajectory: str = "l
     align = map_to_world(map_dir, data)
     gs = GroundStation(map_dir, "tcpin:127.0.0.1:0")
     tmp = Path(workdir or tempfile.mkdtemp(prefix="sfly-ground-flight-"))
-    jobs = [(f"mav{k}", k, trajectory, gs.url, str(tmp / f"mav{k}")) for k in range(1, vehicles + 1)]
+    # the world is the scenario's seed: every vehicle flies seed 1's, each its own path
+    paths = [trajectory, "figure8", "short", "loop"][:vehicles]
+    jobs = [(f"mav{k}", 1, paths[k - 1], gs.url, str(tmp / f"mav{k}")) for k in range(1, vehicles + 1)]
     jobs.append(("alone", 1, trajectory, None, str(tmp / "alone")))
     t0 = time.monotonic()
     try:
@@ -402,8 +403,12 @@ def in_flight(map_dir: Path, data: Path, vehicles: int = 3, trajectory: str = "l
             f |= {"global_rms_m": float(np.sqrt(np.mean(err ** 2))), "global_max_m": float(err.max()),
                   "global_final_m": float(err[-1])}
         figures_out[name] = f
-        print(f"  {name}: {g['sent']} keyframes sent, {g['accepted']} localised, {g['applied']} applied, "
+        print(f"  {name} ({res.get('trajectory')}): {g['sent']} keyframes sent, {g['accepted']} localised, {g['applied']} applied, "
               f"{g['unanswered']} unanswered; global pose error RMS {f.get('global_rms_m', float('nan')) * 100:.1f} cm "
               f"max {f.get('global_max_m', float('nan')) * 100:.1f} cm; local estimate final drift {drift:.2f} m, "
               f"RMS ATE {nav.get('ate_rmse_m', float('nan')):.2f} m")
     return figures_out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -4,7 +4,6 @@ TCP link to the ground station (tools/groundstation.py) holding the mapper's map
 team survey (tests/conftest.py team_map). The vehicle starts in its own local frame: it is
 brought into the map's, its filter takes the global poses, and the link is cut in flight and
 comes back while the vehicle flies on."""
-import math
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """The ground link (groundstation/link.py): wire format, bad frames counted, a real TCP server and
 clients on loopback, reconnection after a cut, bounded queues, bad input the server survives."""
 import socket
-import threading
 import time
 
 import numpy as np

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, SFLY
-from groundstation.localiser import Localiser, LocaliserConfig, LocaliserError, umeyama
+from groundstation.localiser import Localiser, LocaliserError, umeyama
 from groundstation.place.features import Extractor
 from groundstation.place.views import ViewRenderer, camera_pose, keyframe_from_view, pinhole_camera
 

@@ -260,7 +260,7 @@ def main(argv=None) -> int:
     ap.add_argument("--flight", default="loop", help="the vision path the in-flight figures fly (tools.vision_flight: "
                     "loop, one lap round the equipment hall, 108 m; loops, five; '' for none)")
     args = ap.parse_args(argv)
-    from bridge.worldgen import AREA_SIZE_M, AREA_SW_NED, firefighter_area
+    from bridge.worldgen import AREA_SIZE_M, firefighter_area
     from groundstation.localiser import Localiser
     from groundstation.place.views import ViewRenderer, pinhole_camera, random_poses
     data = Path(args.data)

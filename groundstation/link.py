@@ -407,6 +407,11 @@ class GroundLinkClient:
             if conn is None and now >= next_try:
                 try:
                     s = socket.create_connection((self.host, self.port), timeout=1.0)
+                    if s.getsockname() == s.getpeername():
+                        # TCP's simultaneous open: with nothing listening on a port in the ephemeral
+                        # range, a connect can pick that very port as its source and reach itself
+                        s.close()
+                        raise ConnectionRefusedError("connected to itself")
                     conn = _Conn(s)
                     self._sel.register(s, selectors.EVENT_READ, conn)
                     conn.send(MSG_HELLO, self.hello.to_bytes(), self.clock_ns)

@@ -134,7 +134,7 @@ class Echo:
 
 @pytest.fixture
 def server():
-    s = GroundServer("tcpin:127.0.0.1:0", Echo())
+    s = GroundServer("tcpin:127.0.0.1:0", Echo(), queue=8)     # a loaded machine must not make it drop
     yield s
     s.close()
 
@@ -183,7 +183,9 @@ def test_no_ground_station_never_blocks_the_vehicle(free_tcp_port):
             c.send_keyframe(kf(i=i))
         assert time.monotonic() - t0 < 1.0 and c.poses() == [] and not c.connected
         assert wait_for(lambda: c.summary()["keyframes_dropped"] == 7)     # the queue keeps the newest 3
-        s = GroundServer(f"tcpin:127.0.0.1:{free_tcp_port}", Echo())      # the ground station comes up later
+        # the ground station comes up later (its queue long enough for all three: the three arrive
+        # in one read, and with its default queue of 2 the oldest may be dropped before it is taken)
+        s = GroundServer(f"tcpin:127.0.0.1:{free_tcp_port}", Echo(), queue=8)
         try:
             assert wait_for(lambda: c.stats.poses_received == 3)
             assert [p.keyframe_id for p in c.poses()] == [8, 9, 10]

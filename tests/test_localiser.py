@@ -175,17 +175,16 @@ def test_the_ground_station_answers_over_tcp(mapped):
            "T_body_cam": list(T_bc.reshape(16))}
     c = GroundLinkClient(gs.url, Hello("mav5", 5, cam), queue=16)
     try:
-        truth = {}
-        for i in range(5):
+        import time
+        truth, got = {}, []
+        for i in range(5):                      # one at a time, each answered before the next (a vehicle at 1 Hz)
             rec, T_true = view(rnd, 1.0 + i, 2.0 + 0.5 * i, 5.0, 20 * i, T_bc, i, "mav5")
             truth[i] = T_true
             c.send_keyframe(rec)
-        import time
-        got = []
-        t_end = time.monotonic() + 60
-        while len(got) < 5 and time.monotonic() < t_end:
-            got += c.poses()
-            time.sleep(0.05)
+            t_end = time.monotonic() + 60
+            while len(got) < i + 1 and time.monotonic() < t_end:
+                got += c.poses()
+                time.sleep(0.01)
         assert sorted(p.keyframe_id for p in got) == [0, 1, 2, 3, 4]
         ok = [p for p in got if p.accepted]
         assert len(ok) >= 4

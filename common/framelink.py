@@ -45,6 +45,19 @@ _DTYPE = {MONO8: np.uint8, DEPTH32F: np.float32}
 MAX_PIXELS = 4096 * 4096
 
 
+def skip_to_magic(buf: bytearray, magic: bytes) -> tuple[int, bool]:
+    """Drop the bytes of a receive buffer before the next `magic`, keeping a tail that may be the
+    start of one cut by the read: (bytes dropped, whether `buf` now starts with the magic). The
+    resynchronisation of every framed stream here (camera frames, the ground link)."""
+    i = buf.find(magic)
+    if i < 0:
+        n = max(0, len(buf) - (len(magic) - 1))
+        del buf[:n]
+        return n, False
+    del buf[:i]
+    return i, True
+
+
 class FrameLinkError(SflyError):
     """A frame that cannot be sent (wrong type or size)."""
 
@@ -127,16 +140,10 @@ class FrameReceiver:
         out = []
         buf = self._buf
         while True:
-            i = buf.find(MAGIC)
-            if i < 0:
-                keep = len(MAGIC) - 1                      # a magic may straddle two reads
-                if len(buf) > keep:
-                    self.garbage_bytes += len(buf) - keep
-                    del buf[:len(buf) - keep]
+            skipped, found = skip_to_magic(buf, MAGIC)
+            self.garbage_bytes += skipped
+            if not found:
                 break
-            if i > 0:
-                self.garbage_bytes += i
-                del buf[:i]
             if len(buf) < HEADER_BYTES:
                 break
             magic, version, enc, cam, t_ns, w, h, n = _HEADER.unpack_from(buf, 0)

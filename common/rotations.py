@@ -94,3 +94,14 @@ def rotate_inv_f(q, v) -> tuple[float, float, float]:
 
 def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """The 3x3 rotation by `yaw` (rad) about z (NED: a heading change, positive east of north)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def yaw_of(R: np.ndarray) -> float:
+    """The heading (rad, about z) of a rotation matrix: the angle its x axis makes in the xy plane."""
+    return math.atan2(R[1, 0], R[0, 0])

@@ -110,7 +110,7 @@ from numba import njit
 from airframes.firefly import CAM0
 from airframes.spec import ImuNoise
 from common.errors import SflyError
-from common.rotations import dcm_to_quat, euler_to_quat
+from common.rotations import dcm_to_quat, euler_to_quat, rot_z, yaw_of
 
 log = logging.getLogger(__name__)
 
@@ -650,6 +650,12 @@ class VisualInertialEkf:
             return UpdateStatus.DEFERRED
         return self._apply(t, z_p, z_q, Rm)
 
+    def state_at(self, t_ns: int) -> np.ndarray | None:
+        """The nominal state (28) of the delay buffer's newest IMU sample at or before t_ns; None if
+        t_ns is older than the buffer. Read-only."""
+        i = self._buf.find(int(t_ns))
+        return None if i is None else self._buf.x[self._buf.slot(i)]
+
     def update_world_pose(self, t_ns: int, p_w_i, q_w_i, R=None, *, motion_sigma_mps: float = 0.05,
                           motion_sigma_rps: float = 0.01) -> UpdateStatus:
         """An absolute pose of the IMU in the filter's world (a global localisation mapped into it):
@@ -669,21 +675,19 @@ class VisualInertialEkf:
         if not self.initialised:
             self.health.uninitialised += 1
             return UpdateStatus.UNINITIALISED
-        buf = self._buf
         t_k = int(t_ns) - int(round(self.cfg.vision_time_offset_s * 1e9))      # the image's time, as update_pose
         if t_k > self.t_ns:
             self.health.invalid += 1                  # from the future of the IMU
             return UpdateStatus.INVALID
         t_m = self._last_meas_ns if self._last_meas_ns is not None else self.t_ns
         t_m = max(t_m, t_k)                           # newer than every measurement: applied at its stamp
-        i = buf.find(t_k)
-        j = buf.find(t_m)
-        if i is None or j is None:
+        x_k, x_m = self.state_at(t_k), self.state_at(t_m)
+        if x_k is None or x_m is None:
             self.health.world_too_old += 1
             return UpdateStatus.TOO_OLD
-        x_k = buf.x[buf.slot(i)]
         snap = self._meas_snapshot
-        x_m = snap[1] if snap is not None and snap[0] == t_m else buf.x[buf.slot(j)]
+        if snap is not None and snap[0] == t_m:       # the last measurement, between two IMU samples
+            x_m = snap[1]
         # the filter's motion from t_k to t_m, applied to the fix
         R_k, R_m = dcm(x_k[X_Q]), dcm(x_m[X_Q])
         R_z = dcm(_normalised(z_q))
@@ -821,10 +825,8 @@ class VisualInertialEkf:
         R_old, R_new = dcm(x_old[X_Q]), dcm(x_new[X_Q])
         c_old = x_old[X_P] + R_old @ x_old[X_PIC]
         c_new = x_new[X_P] + R_new @ x_new[X_PIC]
-        D = R_new @ R_old.T
-        psi = math.atan2(D[1, 0], D[0, 0])
-        Rz = np.array([[math.cos(psi), -math.sin(psi), 0.0], [math.sin(psi), math.cos(psi), 0.0], [0.0, 0.0, 1.0]])
-        self.p_w_a = c_new + Rz @ (self.p_w_a - c_old)
+        psi = yaw_of(R_new @ R_old.T)
+        self.p_w_a = c_new + rot_z(psi) @ (self.p_w_a - c_old)
         qz_inv = np.array([math.cos(psi / 2), 0.0, 0.0, -math.sin(psi / 2)])
         self.q_v_w_anchor = _normalised(qmul(self.q_v_w_anchor, qz_inv))
         x_new[X_QVW] = _normalised(qmul(x_new[X_QVW], qz_inv))

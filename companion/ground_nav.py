@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.rotations import dcm_to_quat
+from common.rotations import dcm_to_quat, quat_to_dcm, rot_z, yaw_of
 
 log = logging.getLogger(__name__)
 
@@ -172,12 +172,9 @@ class GroundNav:
         """The filter's body pose T_local_body at t_ns (its delay buffer)."""
         from companion.ekf import X_P, X_Q, dcm
         ekf = self.node.ekf
-        if ekf is None or not ekf.initialised:
+        x = ekf.state_at(t_ns) if ekf is not None and ekf.initialised else None
+        if x is None:
             return None
-        i = ekf._buf.find(int(t_ns))
-        if i is None:
-            return None
-        x = ekf._buf.x[ekf._buf.slot(i)]
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = dcm(x[X_Q]), x[X_P]
         return T
@@ -186,12 +183,9 @@ class GroundNav:
         """T_map_local from the fixes: the rotation about the vertical by the mean heading difference,
         the translation by the mean of the positions through it; refused (and started again) if
         the fixes disagree by more than max_align_spread_m."""
-        yaws = []
-        for T_l, T_m in self._fixes:
-            D = T_m[:3, :3] @ T_l[:3, :3].T
-            yaws.append(math.atan2(D[1, 0], D[0, 0]))
+        yaws = [yaw_of(T_m[:3, :3] @ T_l[:3, :3].T) for T_l, T_m in self._fixes]
         psi = math.atan2(np.mean(np.sin(yaws)), np.mean(np.cos(yaws)))
-        Rz = np.array([[math.cos(psi), -math.sin(psi), 0.0], [math.sin(psi), math.cos(psi), 0.0], [0.0, 0.0, 1.0]])
+        Rz = rot_z(psi)
         t = np.array([T_m[:3, 3] - Rz @ T_l[:3, 3] for T_l, T_m in self._fixes])
         spread = float(np.linalg.norm(t - t.mean(axis=0), axis=1).max())
         if spread > self.cfg.max_align_spread_m:
@@ -213,7 +207,6 @@ class GroundNav:
         R, p = self.T_map_local[:3, :3], self.T_map_local[:3, 3]
         out = []
         for r in self.node.rows:
-            from common.rotations import quat_to_dcm
             out.append((r.t_s, *(R @ r.p_ned_m + p), *dcm_to_quat(R @ quat_to_dcm(r.q_wxyz))))
         return np.array(out, float).reshape(-1, 8)
 

@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.errors import SflyError
+from common.framelink import skip_to_magic
 
 log = logging.getLogger(__name__)
 
@@ -113,16 +114,11 @@ class Parser:
         out = []
         buf = self._buf
         while True:
-            i = buf.find(MAGIC)
-            if i < 0:
-                keep = len(MAGIC) - 1                 # a magic may straddle the next read
-                if len(buf) > keep:
-                    self.drops["bytes"] = self.drops.get("bytes", 0) + len(buf) - keep
-                    del buf[:len(buf) - keep]
+            skipped, found = skip_to_magic(buf, MAGIC)
+            if skipped:
+                self.drops["bytes"] = self.drops.get("bytes", 0) + skipped
+            if not found:
                 return out
-            if i:
-                self.drops["bytes"] = self.drops.get("bytes", 0) + i
-                del buf[:i]
             if len(buf) < HEADER.size:
                 return out
             _, version, type_, _, seq, t_ns, n = HEADER.unpack_from(buf)
@@ -528,6 +524,7 @@ class GroundServer:
         self._hello: dict[str, Hello] = {}
         self._conn_of: dict[str, _Conn] = {}
         self._newest: dict[str, int] = {}
+        self._rr = 0                               # the round robin's next vehicle (index into the sorted names)
         self._clock: dict[str, int] = {}          # each vehicle's simulation time, from its messages
         self._lock = threading.Lock()
         self._work = threading.Condition(self._lock)
@@ -689,7 +686,7 @@ class GroundServer:
         names = sorted(self._queues)
         if not names:
             return None
-        start = getattr(self, "_rr", 0)
+        start = self._rr
         for i in range(len(names)):
             name = names[(start + i) % len(names)]
             rec = self._queues[name].get()

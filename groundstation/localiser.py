@@ -140,46 +140,41 @@ class MapKeyframes:
         self.left_out = [r[1] for r in rows if r[2] != main]
         vids = tuple(self.vehicles.values())
         lm = con.execute("SELECT id, x, y, z FROM landmarks ORDER BY id").fetchall()
-        self.lm_ids = np.array([r[0] for r in lm], np.int64)
-        self.lm_X = np.array([r[1:] for r in lm], float).reshape(-1, 3)
+        lm_ids = np.array([r[0] for r in lm], np.int64)
+        lm_X = np.array([r[1:] for r in lm], float).reshape(-1, 3)
         self.by_vo: dict[tuple[str, int], int] = {}
         self.T_map_body: dict[int, np.ndarray] = {}
-        self.desc: dict[int, np.ndarray] = {}
-        self.X: dict[int, np.ndarray] = {}
-        self.landmark: dict[int, np.ndarray] = {}
-        from common.rotations import quat_to_dcm
-        names = {v: k for k, v in self.vehicles.items()}
-        q = f"SELECT k.id, k.vehicle_id, k.vo_id, k.tx, k.ty, k.tz, k.qw, k.qx, k.qy, k.qz, f.rows, f.descriptors, " \
-            f"f.landmark_ids, f.keypoints FROM keyframes k JOIN features f ON f.keyframe_id = k.id " \
-            f"WHERE k.vehicle_id IN ({','.join('?' * len(vids))})"
         self.px: dict[int, np.ndarray] = {}
+        self.desc: dict[int, np.ndarray] = {}
+        self.X: dict[int, np.ndarray] = {}            # a map point per feature (NaN: none)
         self.vehicle_of: dict[int, int] = {}
         self.cameras: dict[int, tuple] = {}            # vehicle id -> (PinholeCamera, T_body_cam)
+        self.from_heightmap = 0
+        from common.rotations import quat_to_dcm
+        names = {v: k for k, v in self.vehicles.items()}
+        marks = ','.join('?' * len(vids))
         for r in con.execute(f"SELECT id, width, height, fx, fy, cx, cy, distortion, T_body_cam FROM vehicles "
-                             f"WHERE id IN ({','.join('?' * len(vids))})", vids):
+                             f"WHERE id IN ({marks})", vids):
             self.cameras[int(r[0])] = (PinholeCamera(r[1], r[2], r[3], r[4], r[5], r[6], np.frombuffer(r[7], "<f8")),
                                        np.frombuffer(r[8], "<f8").reshape(4, 4))
-        self.from_heightmap = 0
+        q = f"SELECT k.id, k.vehicle_id, k.vo_id, k.tx, k.ty, k.tz, k.qw, k.qx, k.qy, k.qz, f.rows, f.keypoints, " \
+            f"f.descriptors, f.landmark_ids FROM keyframes k JOIN features f ON f.keyframe_id = k.id " \
+            f"WHERE k.vehicle_id IN ({marks})"
         for r in con.execute(q, vids):
             kid = int(r[0])
             T = np.eye(4)
             qq = np.array(r[6:10], float)
             T[:3, :3] = quat_to_dcm(qq / np.linalg.norm(qq))
             T[:3, 3] = r[3:6]
-            n = int(r[10])
-            lids = np.frombuffer(r[12], "<i8").reshape(n)
-            X = np.full((n, 3), np.nan)
+            px, desc, lids = mapdb.features_from_row(*r[10:14])
+            X = np.full((len(px), 3), np.nan)
             has = lids > 0
-            k = np.searchsorted(self.lm_ids, lids[has])
-            ok = (k < len(self.lm_ids)) & (self.lm_ids[np.minimum(k, len(self.lm_ids) - 1)] == lids[has])
-            idx = np.flatnonzero(has)[ok]
-            X[idx] = self.lm_X[k[ok]]
+            k = np.searchsorted(lm_ids, lids[has])
+            ok = (k < len(lm_ids)) & (lm_ids[np.minimum(k, len(lm_ids) - 1)] == lids[has])
+            X[np.flatnonzero(has)[ok]] = lm_X[k[ok]]
             self.by_vo[(names[int(r[1])], int(r[2]))] = kid
             self.T_map_body[kid] = T
-            self.desc[kid] = np.frombuffer(r[11], "u1").reshape(n, 32)
-            self.X[kid] = X
-            self.landmark[kid] = np.where(np.isin(np.arange(n), idx), lids, -1)
-            self.px[kid] = np.frombuffer(r[13], "<f4").reshape(n, 2)
+            self.px[kid], self.desc[kid], self.X[kid] = px, desc, X
             self.vehicle_of[kid] = int(r[1])
 
     def _centres(self):
@@ -318,7 +313,6 @@ class Localiser:
     def localise(self, rec, camera: PinholeCamera, T_body_cam: np.ndarray) -> Localisation:
         """One keyframe record (companion.keyframes.KeyframeRecord) of a vehicle with `camera`."""
         w0 = time.perf_counter()
-        c = self.conf
         self.stats["queries"] += 1
         loc = Localisation(rec.vehicle, rec.id, rec.t_ns, False, "")
         try:

@@ -131,12 +131,16 @@ def write_sparse(con: sqlite3.Connection, m, kind_of) -> dict[int, int]:
     return kid
 
 
+def features_from_row(n: int, keypoints: bytes, descriptors: bytes, landmark_ids: bytes):
+    """A features row's blobs as (keypoints (n, 2) float32, descriptors (n, 32) uint8, landmark ids (n,) int64)."""
+    return (np.frombuffer(keypoints, "<f4").reshape(n, 2), np.frombuffer(descriptors, "u1").reshape(n, 32),
+            np.frombuffer(landmark_ids, "<i8").reshape(n))
+
+
 def read_keyframe_features(con: sqlite3.Connection, keyframe_id: int):
     """(keypoints (n, 2) float32, descriptors (n, 32) uint8, landmark ids (n,) int64) of one keyframe."""
     row = con.execute("SELECT rows, keypoints, descriptors, landmark_ids FROM features WHERE keyframe_id = ?",
                       (keyframe_id,)).fetchone()
     if row is None:
         raise MapFileError(f"map: no keyframe {keyframe_id}")
-    n = row[0]
-    return (np.frombuffer(row[1], "<f4").reshape(n, 2), np.frombuffer(row[2], "u1").reshape(n, 32),
-            np.frombuffer(row[3], "<i8").reshape(n))
+    return features_from_row(*row)

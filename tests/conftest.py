@@ -24,6 +24,17 @@ def rerun_verify_and_list(rrd: Path) -> str:
                           env=env).stdout
 
 
+def wait_until(cond, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:
+    """Poll `cond` until it holds or `timeout_s` has passed (wall time); its last answer."""
+    import time
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(poll_s)
+    return cond()
+
+
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     """A port the OS has just handed out on 127.0.0.1 (bound to 0, then released)."""
     with socket.socket(socket.AF_INET, kind) as s:

@@ -8,20 +8,8 @@ comes back while the vehicle flies on."""
 import numpy as np
 import pytest
 
+from groundstation.mapping.truth import map_to_world
 from tools.fly import FlyOptions, run_flight
-
-
-def _map_to_world(map_dir, recording):
-    from groundstation.keyframes import load_vehicle
-    from groundstation.mapping.truth import true_body_poses, umeyama
-    from tools.recorder import read_tum
-    P, Q = [], []
-    for k in (1, 2, 3):
-        tum = read_tum(map_dir / "keyframes" / f"mav{k}.tum")
-        truth = true_body_poses(load_vehicle(recording / f"mav{k}"), np.round(tum[:, 0] * 1e9).astype(np.int64))
-        P.append(tum[:, 1:4])
-        Q.append(truth[:, :3, 3])
-    return umeyama(np.concatenate(P), np.concatenate(Q))
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +38,7 @@ def cut_flight(team_map, team_recording, tmp_path_factory):
     finally:
         if gs["s"] is not None:
             gs["s"].close()
-    return f, out, events, _map_to_world(out_map, team_recording)
+    return f, out, events, map_to_world(out_map, team_recording)
 
 
 def test_the_vehicle_is_brought_into_the_map_frame(cut_flight):

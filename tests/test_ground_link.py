@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import wait_until
 from groundstation.link import (MAGIC, MSG_HEARTBEAT, MSG_HELLO, MSG_KEYFRAME, MSG_POSE, POSE_ACCEPTED, POSE_REFUSED,
                                 DropQueue, GroundLinkClient, GroundServer, Hello, LinkError, Message, Parser,
                                 PoseUpdate, encode, parse_url)
@@ -20,12 +21,7 @@ def kf(vehicle="mav1", i=1, **kw):
 
 
 def wait_for(cond, timeout_s=10.0):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
+    return wait_until(cond, timeout_s)
 
 
 # ----------------------------------------------------------------------------------------- wire format
@@ -175,8 +171,8 @@ def test_the_link_cut_and_resumed(server):
         c.close()
 
 
-def test_no_ground_station_never_blocks_the_vehicle(free_tcp_port):
-    c = GroundLinkClient(f"tcp:127.0.0.1:{free_tcp_port}", Hello("mav1", 1, CAM), queue=3, retry_s=0.1)
+def test_no_ground_station_never_blocks_the_vehicle(tcp_port):
+    c = GroundLinkClient(f"tcp:127.0.0.1:{tcp_port}", Hello("mav1", 1, CAM), queue=3, retry_s=0.1)
     try:
         t0 = time.monotonic()
         for i in range(1, 11):
@@ -185,7 +181,7 @@ def test_no_ground_station_never_blocks_the_vehicle(free_tcp_port):
         assert wait_for(lambda: c.summary()["keyframes_dropped"] == 7)     # the queue keeps the newest 3
         # the ground station comes up later (its queue long enough for all three: the three arrive
         # in one read, and with its default queue of 2 the oldest may be dropped before it is taken)
-        s = GroundServer(f"tcpin:127.0.0.1:{free_tcp_port}", Echo(), queue=8)
+        s = GroundServer(f"tcpin:127.0.0.1:{tcp_port}", Echo(), queue=8)
         try:
             assert wait_for(lambda: c.stats.poses_received == 3)
             assert [p.keyframe_id for p in c.poses()] == [8, 9, 10]
@@ -239,9 +235,3 @@ def test_bad_input_is_counted_and_the_others_are_served(server):
     finally:
         raw.close()
         good.close()
-
-
-@pytest.fixture
-def free_tcp_port():
-    from tests.conftest import free_port
-    return free_port(socket.SOCK_STREAM)

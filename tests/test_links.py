@@ -13,6 +13,7 @@ import pytest
 from common.errors import LinkError, SflyError
 from common.links import (DEFAULT_BAUD, Link, LinkSpec, MemoryLink, SerialLink, TcpClientLink,
                           TcpServerLink, UdpInLink, UdpOutLink, memory_pair, open_link, parse_url)
+from conftest import wait_until
 from tools.vserial import VirtualSerialPair
 
 pytestmark = pytest.mark.timeout(30)
@@ -25,15 +26,6 @@ def read_exactly(link, nbytes: int, timeout_s: float = 3.0) -> bytes:
         link.wait_readable(0.05)
         got += link.read()
     return bytes(got)
-
-
-def wait_until(cond, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(poll_s)
-    return cond()
 
 
 def free_tcp_port() -> int:

@@ -9,8 +9,10 @@ import subprocess
 import numpy as np
 import pytest
 
+from common.rotations import rot_z
 from conftest import ROOT, SFLY
 from groundstation.localiser import Localiser, LocaliserError, umeyama
+from groundstation.mapping.truth import map_to_world, relative_error, to_world
 from groundstation.place.features import Extractor
 from groundstation.place.views import ViewRenderer, camera_pose, keyframe_from_view, pinhole_camera
 
@@ -28,36 +30,16 @@ def mapped(team_map, team_recording):
     """(map folder, (R, t, s) taking map coordinates to the world's, T_body_cam0, world renderer)."""
     from bridge.worldgen import firefighter_area
     from groundstation.keyframes import load_vehicle
-    from groundstation.mapping.truth import true_body_poses
-    from tools.recorder import read_tum
     out, r = team_map
     assert r.returncode == 0, r.stderr[-2000:]
-    P_map, P_world = [], []
-    for k in (1, 2, 3):
-        tum = read_tum(out / "keyframes" / f"mav{k}.tum")
-        v = load_vehicle(team_recording / f"mav{k}")
-        truth = true_body_poses(v, np.round(tum[:, 0] * 1e9).astype(np.int64))
-        P_map.append(tum[:, 1:4])
-        P_world.append(truth[:, :3, 3])
-    from groundstation.mapping.truth import umeyama as evo_umeyama
-    R, t, s = evo_umeyama(np.concatenate(P_map), np.concatenate(P_world))
-    return out, (R, t, s), v.T_body_cam0, ViewRenderer(firefighter_area(1), noise_seed=5)
-
-
-def to_world(align, T_map_body):
-    R, t, s = align
-    return _T(R @ T_map_body[:3, :3], s * R @ T_map_body[:3, 3] + t)
+    T_bc = load_vehicle(team_recording / "mav1").T_body_cam0
+    return out, map_to_world(out, team_recording), T_bc, ViewRenderer(firefighter_area(1), noise_seed=5)
 
 
 def view(renderer, n, e, alt, yaw_deg, T_bc, i, vehicle, tilt_deg=0.0, ex=Extractor()):
     R, p = camera_pose(n, e, -(renderer.ground_below(n, e) + alt), math.radians(yaw_deg), math.radians(tilt_deg), 0.7)
     rec = keyframe_from_view(renderer, R, p, ex, CAM, vehicle=vehicle, keyframe_id=i, t_ns=(i + 1) * 10**9)
     return rec, _T(R, p) @ np.linalg.inv(T_bc)          # the record (VO world = NED) and the true body pose
-
-
-def pose_error(T_a, T_b):
-    D = np.linalg.inv(T_a) @ T_b
-    return float(np.linalg.norm(D[:3, 3])), math.degrees(math.acos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
 
 
 def test_views_of_the_mapped_ground_localise_in_the_world_frame(mapped):
@@ -74,7 +56,7 @@ def test_views_of_the_mapped_ground_localise_in_the_world_frame(mapped):
             if not res.accepted:
                 refused += 1
                 continue
-            errs.append(pose_error(to_world(align, res.T_map_body), T_true))
+            errs.append(relative_error(to_world(align, res.T_map_body), T_true))
             assert res.cov is not None and np.all(np.linalg.eigvalsh(res.cov) > 0)
     errs = np.array(errs)
     assert refused <= 3, f"{refused} of 16 refused"
@@ -87,9 +69,7 @@ def test_a_vehicle_at_an_unknown_offset_is_brought_into_the_map_frame(mapped):
     its first localisations the ground station holds its VO-to-map similarity, predicts its next
     pose from its VO pose alone, and that prediction is right in the world frame."""
     out, align, T_bc, rnd = mapped
-    a = math.radians(70)
-    Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
-    T_vo_world = _T(Rz, (30.0, -12.0, 4.0))
+    T_vo_world = _T(rot_z(math.radians(70)), (30.0, -12.0, 4.0))
     s_vo = 2.5
 
     def into_vo(rec):
@@ -112,7 +92,7 @@ def test_a_vehicle_at_an_unknown_offset_is_brought_into_the_map_frame(mapped):
         assert abs(s * align[2] - s_vo) < 0.05 * s_vo                # the VO scale's correction
         rec, T_true = view(rnd, 6.0, 5.5, 5.5, 70, T_bc, 9, "mav7")
         T_map_cam = tr.predict(into_vo(rec).T_world_cam)
-        dp, da = pose_error(to_world(align, T_map_cam @ np.linalg.inv(T_bc)), T_true)
+        dp, da = relative_error(to_world(align, T_map_cam @ np.linalg.inv(T_bc)), T_true)
         assert dp < 0.2 and da < 1.0
 
 
@@ -189,7 +169,7 @@ def test_the_ground_station_answers_over_tcp(mapped):
         ok = [p for p in got if p.accepted]
         assert len(ok) >= 4
         for p in ok:
-            dp, da = pose_error(to_world(align, p.T_map_body), truth[p.keyframe_id])
+            dp, da = relative_error(to_world(align, p.T_map_body), truth[p.keyframe_id])
             assert dp < 0.25 and da < 1.5
         assert ok[-1].T_map_vo is not None
         assert "1 vehicles, 5 keyframes" in gs.summary_line()
@@ -198,11 +178,9 @@ def test_the_ground_station_answers_over_tcp(mapped):
         gs.close()
 
 
-def test_sfly_groundstation_runs_on_its_own(mapped, tmp_path):
-    from conftest import free_port
-    import socket
+def test_sfly_groundstation_runs_on_its_own(mapped, tcp_port):
     out, *_ = mapped
-    port = free_port(socket.SOCK_STREAM)
+    port = tcp_port
     r = subprocess.run(SFLY + ["groundstation", "--map", str(out), "--listen", f"tcpin:127.0.0.1:{port}",
                                "--duration", "2"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -216,8 +194,7 @@ def test_sfly_groundstation_runs_on_its_own(mapped, tmp_path):
 def test_umeyama_recovers_a_similarity():
     rng = np.random.default_rng(0)
     X = rng.normal(size=(20, 3))
-    a = 0.7
-    R = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+    R = rot_z(0.7)
     Y = 2.5 * X @ R.T + (1, 2, 3)
     S = umeyama(X, Y)
     np.testing.assert_allclose(S[:3, :3], 2.5 * R, atol=1e-9)

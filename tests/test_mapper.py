@@ -6,7 +6,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from common.rotations import euler_to_quat, quat_to_dcm
+from common.rotations import euler_to_quat, quat_to_dcm, rot_z
 from companion.euroc import CameraInfo
 from companion.keyframes import KeyframeRecord
 from groundstation import mapdb
@@ -50,11 +50,6 @@ def track(n, start, step, yaw0, rng, tilt_deg=3.0):
                           yaw0 + 0.05 * i)
         out.append(_T(quat_to_dcm(q), np.asarray(start) + i * np.asarray(step)))
     return out
-
-
-def rot_z(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
 def test_gravity_rotation_puts_up_on_minus_z_and_forward_on_north():

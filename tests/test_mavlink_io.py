@@ -22,6 +22,7 @@ from common.errors import SflyError
 from common.links import memory_pair, open_link
 from common.mavlink_io import MavEndpoint, check_fastcrc
 from common.tlog import TlogWriter
+from conftest import wait_until
 from tools.vserial import VirtualSerialPair
 
 pytestmark = pytest.mark.timeout(60)
@@ -42,15 +43,6 @@ def collect(ep: MavEndpoint, count: int, timeout_s: float = 3.0) -> list:
         ep.wait(0.05)
         msgs += ep.receive()
     return msgs
-
-
-def wait_until(cond, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @pytest.fixture(params=["memory", "udp", "tcp", "serial"])

@@ -58,13 +58,18 @@ def test_frames_go_into_the_rerun_recording(dataset):
     (["--sequence", "loop-the-loop"], "loop-the-loop"),
 ])
 def test_sfly_record_bad_input_is_one_line_and_exit_1(tmp_path, args, message):
-    out = tmp_path / "seq"
+    out = _refused_record(tmp_path / "seq", args, message)
+    assert not (out / "mav0").exists()
+
+
+def _refused_record(out, args, message):
+    """`sfly record --out OUT ARGS` must end with exit 1 and one line saying `message`."""
     r = subprocess.run(SFLY + ["record", "--out", str(out)] + args, cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("sfly record: error: ") \
         and message in lines[0], r.stderr
-    assert not (out / "mav0").exists()
+    return out
 
 
 # ------------------------------------------------------------------------------- three vehicles
@@ -153,10 +158,5 @@ def test_a_failing_vehicle_is_one_line_naming_it(tmp_path):
     (["--vehicles", "2", "--workers", "0"], "--workers 0: must be at least 1"),
 ])
 def test_sfly_record_team_bad_input_is_one_line(tmp_path, args, message):
-    out = tmp_path / "team"
-    r = subprocess.run(SFLY + ["record", "--out", str(out)] + args, cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("sfly record: error: ") \
-        and message in lines[0], r.stderr
+    out = _refused_record(tmp_path / "team", args, message)
     assert not (out / "mav1").exists()

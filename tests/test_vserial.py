@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from conftest import wait_until
 from tools.vserial import VirtualSerialPair
 
 pytestmark = pytest.mark.timeout(60)
@@ -26,15 +27,6 @@ def read_exactly(port: serial.Serial, nbytes: int, timeout_s: float = 3.0) -> by
     while len(got) < nbytes and time.monotonic() < deadline:
         got += port.read(nbytes - len(got))
     return bytes(got)
-
-
-def wait_until(cond, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def open_port(path: str) -> serial.Serial:

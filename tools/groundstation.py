@@ -9,7 +9,6 @@ serves: one line when it is ready, warnings for bad input, one summary line when
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 import numpy as np
@@ -35,7 +34,6 @@ class GroundStation:
         self.localiser = Localiser(map_path, conf or LocaliserConfig())
         self._cams: dict[str, tuple] = {}
         self.latency_s: list[float] = []
-        self.lock = threading.Lock()
         try:
             self.server = GroundServer(listen, self.handle)
         except BaseException:
@@ -61,8 +59,7 @@ class GroundStation:
     def handle(self, hello, rec):
         from groundstation.link import POSE_ACCEPTED, POSE_REFUSED, PoseUpdate
         cam, T_bc = self.camera(hello)
-        with self.lock:
-            loc = self.localiser.localise(rec, cam, T_bc)
+        loc = self.localiser.localise(rec, cam, T_bc)     # (only the server's localiser thread calls this)
         self.latency_s.append(loc.seconds)
         if not loc.accepted:
             return PoseUpdate(rec.id, rec.t_ns, POSE_REFUSED, loc.inliers)

@@ -63,7 +63,6 @@ def localise_folder(map_path, data, vehicle: str | None = None, localiser=None, 
 
 
 def cmd_localise(args) -> int:
-    from groundstation.keyframes import load_vehicle
     from groundstation.localiser import Localiser
     loc = Localiser(args.map)
     try:

@@ -1,6 +1,7 @@
-"""The world's truth for a recorded team, for evaluation only (tools/bench/mapping.py, tests):
-every keyframe's true body pose from its folder's ground truth (the world frame common to all
-vehicles), and one similarity that aligns the map to the world (Umeyama, evo's)."""
+"""The world's truth for a recorded team, for evaluation only (tools/bench/mapping.py,
+tools/bench/localisation.py, tests): every keyframe's true body pose from its folder's ground truth
+(the world frame common to all vehicles), and one similarity that aligns the map to the world
+(Umeyama, evo's)."""
 from __future__ import annotations
 
 import numpy as np
@@ -35,3 +36,30 @@ def relative_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     D = np.linalg.inv(T_a) @ T_b
     ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
     return float(np.linalg.norm(D[:3, 3])), float(ang)
+
+
+def map_to_world(map_dir, data) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) taking map coordinates to the world's, fitted to the positions of every map keyframe
+    (MAP/keyframes/<vehicle>.tum) against its vehicle's ground truth in the recording `data`."""
+    from pathlib import Path
+
+    from groundstation.keyframes import find_vehicles, load_vehicle
+    from tools.recorder import read_tum
+    P, Q = [], []
+    for folder in find_vehicles(data):
+        tum_path = Path(map_dir) / "keyframes" / f"{folder.name}.tum"
+        if not tum_path.is_file():
+            continue
+        tum = read_tum(tum_path)
+        truth = true_body_poses(load_vehicle(folder), np.round(tum[:, 0] * 1e9).astype(np.int64))
+        P.append(tum[:, 1:4])
+        Q.append(truth[:, :3, 3])
+    return umeyama(np.concatenate(P), np.concatenate(Q))
+
+
+def to_world(align, T: np.ndarray) -> np.ndarray:
+    """A map-frame pose T (4x4) in the world by `align` = (R, t, s) of map_to_world."""
+    R, t, s = align
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R @ T[:3, :3], s * R @ T[:3, 3] + t
+    return out

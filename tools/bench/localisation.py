@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from groundstation.mapping.truth import map_to_world, relative_error, to_world
+
 ROOT = Path(__file__).resolve().parents[2]
 SFLY = [sys.executable, "-m", "tools.cli"]
 FALSE_M, FALSE_DEG = 0.5, 5.0
@@ -49,33 +51,6 @@ def _T(R, p):
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p
     return T
-
-
-def _err(T_a, T_b):
-    D = np.linalg.inv(T_a) @ T_b
-    return float(np.linalg.norm(D[:3, 3])), math.degrees(math.acos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))
-
-
-def map_to_world(map_dir: Path, data: Path):
-    """(R, t, s): map coordinates -> world, fitted to every map keyframe's ground truth."""
-    from groundstation.keyframes import find_vehicles, load_vehicle
-    from groundstation.mapping.truth import true_body_poses, umeyama
-    from tools.recorder import read_tum
-    P, Q = [], []
-    for folder in find_vehicles(data):
-        tum_path = map_dir / "keyframes" / f"{folder.name}.tum"
-        if not tum_path.is_file():
-            continue
-        tum = read_tum(tum_path)
-        truth = true_body_poses(load_vehicle(folder), np.round(tum[:, 0] * 1e9).astype(np.int64))
-        P.append(tum[:, 1:4])
-        Q.append(truth[:, :3, 3])
-    return umeyama(np.concatenate(P), np.concatenate(Q))
-
-
-def to_world(align, T):
-    R, t, s = align
-    return _T(R @ T[:3, :3], s * R @ T[:3, 3] + t)
 
 
 def figures(rows) -> dict:
@@ -112,7 +87,7 @@ def in_sequence(loc, folder: Path, align, name: str | None = None):
         c0 = time.thread_time()
         res = loc.localise(kf, cam, v.T_body_cam0)
         cpu = time.thread_time() - c0
-        e = _err(to_world(align, res.T_map_body), T_true) if res.accepted else (math.nan, math.nan)
+        e = relative_error(to_world(align, res.T_map_body), T_true) if res.accepted else (math.nan, math.nan)
         rows.append((res.accepted, *e, cpu))
     return rows, v
 
@@ -128,7 +103,7 @@ def views(loc, renderer, poses, T_bc, align, tag: str, camera):
         res = loc.localise(rec, camera, T_bc)
         cpu = time.thread_time() - c0
         T_true = _T(R, p) @ np.linalg.inv(T_bc)
-        e = _err(to_world(align, res.T_map_body), T_true) if res.accepted else (math.nan, math.nan)
+        e = relative_error(to_world(align, res.T_map_body), T_true) if res.accepted else (math.nan, math.nan)
         rows.append((res.accepted, *e, cpu))
     return rows
 
@@ -182,7 +157,6 @@ def stream_latency(map_dir: Path, folders: list[Path], rate_hz: float = 1.0) -> 
     n = min(len(v.keyframes) for v in vehicles)
     step = max(1, int(round(n / 60)))                                 # ~60 keyframes per vehicle
     kf_lists = [v.keyframes[::step] for v in vehicles]
-    cpu0 = None
     t0 = time.monotonic()
     try:
         for i in range(max(len(x) for x in kf_lists)):

@@ -55,6 +55,18 @@ class FailureStep:
 
 
 @dataclass(frozen=True)
+class FaultStep:
+    """A fault of the team mission (`sfly mission`), to one vehicle at a simulation time."""
+    kind: str                        # ground_link_cut | rotor | companion_stop
+    vehicle: int                     # 1..N
+    t_s: float
+    duration_s: float = 20.0         # ground_link_cut: for this long
+    motor: int = 1                   # rotor: which (1..n), cut off
+
+    KINDS = ("ground_link_cut", "rotor", "companion_stop")
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "hover"
     seed: int = 1
@@ -73,6 +85,7 @@ class Scenario:
         PlanStep(38.0, "land"),
     )
     failures: tuple[FailureStep, ...] = ()
+    faults: tuple[FaultStep, ...] = ()             # the team mission's ([[faults]]; sfly mission)
     params: dict = field(default_factory=dict)     # FCU parameters set at start, e.g. {SYS_FAILURE_EN = 1}
     world: str = ""                  # "" flat ground, no cameras; "firefighter" (generated from seed); a world folder
     world_margin_m: float = 10.0     # "firefighter": open ground around the area (24 m for 20 m views at its corners)
@@ -101,6 +114,15 @@ class Scenario:
                 raise ScenarioError(f"failures: unknown type '{f.type}' (known: {', '.join(FailureStep.TYPES)})")
             if not isinstance(f.motor, int) or f.motor < 0:
                 raise ScenarioError(f"failures: motor {f.motor!r} must be 1..n or 0 for all")
+        for f in self.faults:
+            if f.kind not in FaultStep.KINDS:
+                raise ScenarioError(f"faults: unknown kind '{f.kind}' (known: {', '.join(FaultStep.KINDS)})")
+            if isinstance(f.vehicle, bool) or not isinstance(f.vehicle, int) or f.vehicle < 1:
+                raise ScenarioError(f"faults: vehicle {f.vehicle!r} must be 1..N")
+            if not (f.t_s >= 0 and f.duration_s > 0 and math.isfinite(f.t_s) and math.isfinite(f.duration_s)):
+                raise ScenarioError(f"faults: t_s {f.t_s} must be >= 0 and duration_s {f.duration_s} positive")
+            if isinstance(f.motor, bool) or not isinstance(f.motor, int) or f.motor < 1:
+                raise ScenarioError(f"faults: motor {f.motor!r} must be 1..n")
         if not (self.world_margin_m >= 0 and math.isfinite(self.world_margin_m)):
             raise ScenarioError(f"world_margin_m = {self.world_margin_m}: must be >= 0")
         off = self.camera_time_offset_s
@@ -114,6 +136,7 @@ class Scenario:
         d = dataclasses.asdict(self)
         d["plan"] = [dataclasses.asdict(s) for s in self.plan]
         d["failures"] = [dataclasses.asdict(f) for f in self.failures]
+        d["faults"] = [dataclasses.asdict(f) for f in self.faults]
         return d
 
 
@@ -130,10 +153,10 @@ def _build(cls, data: dict, where: str):
         sub = {"origin": Origin, "sensors": SensorSwitches}.get(name) if cls is Scenario else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}[{name}]")
-        elif cls is Scenario and name in ("plan", "failures"):
+        elif cls is Scenario and name in ("plan", "failures", "faults"):
             if not isinstance(value, list):
                 raise ScenarioError(f"{where}: {name} must be an array of tables ([[{name}]])")
-            item = PlanStep if name == "plan" else FailureStep
+            item = {"plan": PlanStep, "failures": FailureStep, "faults": FaultStep}[name]
             kwargs[name] = tuple(_build(item, s, f"{where}[[{name}]] #{i + 1}") for i, s in enumerate(value))
         elif cls is Scenario and name == "cameras":
             if not isinstance(value, list):

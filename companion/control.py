@@ -104,7 +104,7 @@ class ControlStep:
     command: AttitudeCommand | None     # None when the controller has nothing to offer
     ok: bool
     reason: str = ""                    # why not ok
-    solve_s: float = 0.0                # wall time of the step (what the budget is checked against)
+    solve_s: float = 0.0                # wall time of the step
     source: str = ""                    # which controller produced `command`
     cpu_s: float = 0.0                  # CPU time of the step (this thread), free of other processes' load
 
@@ -142,12 +142,21 @@ class Fallback:
     returns nothing usable or overruns. Both run every step, so the fallback's integrators are
     warm when it takes over. Each switch is logged; `switches` counts the changes to the
     fallback and `fallback_steps` the steps it flew. The primary is back after `recover_steps`
-    good solves in a row."""
+    good solves in a row.
+
+    The budget is checked against the step's CPU time by default (`clock="cpu"`, the thread's):
+    in lockstep the simulation waits for the step, and only the work it took should decide, not
+    how often other processes on a busy machine preempted it (wall time would make the flight
+    depend on the load: a lockstep run must not read the wall clock for a decision). On a
+    vehicle paced by real time `clock="wall"` is the honest measure."""
 
     def __init__(self, primary: PositionControl, fallback: PositionControl, budget_s: float,
-                 recover_steps: int = 5, name: str = "MPC", fallback_name: str = "PID"):
+                 recover_steps: int = 5, name: str = "MPC", fallback_name: str = "PID", clock: str = "cpu"):
+        if clock not in ("cpu", "wall"):
+            raise ValueError(f"Fallback clock {clock!r}: 'cpu' or 'wall'")
         self.primary, self.fallback = primary, fallback
         self.budget_s = budget_s
+        self.clock = clock
         self.recover_steps = recover_steps
         self.name, self.fallback_name = name, fallback_name
         self.active = name
@@ -184,12 +193,14 @@ class Fallback:
         except Exception as exc:            # a solver that raises must not stop the vehicle
             main = ControlStep(None, False, f"{type(exc).__name__}: {exc}".splitlines()[0])
         solve_s = time.perf_counter() - t0
+        cpu_s = time.thread_time() - c0
         self.solve_times_s.append(solve_s)
-        self.cpu_times_s.append(time.thread_time() - c0)
+        self.cpu_times_s.append(cpu_s)
         backup = self.fallback.update(state, reference)
-        good = main.ok and main.command is not None and solve_s <= self.budget_s
+        spent = cpu_s if self.clock == "cpu" else solve_s
+        good = main.ok and main.command is not None and spent <= self.budget_s
         reason = main.reason if not main.ok or main.command is None else \
-            f"solve took {1e3 * solve_s:.2f} ms, budget {1e3 * self.budget_s:.2f} ms"
+            f"solve took {1e3 * spent:.2f} ms ({self.clock}), budget {1e3 * self.budget_s:.2f} ms"
         if self.active == self.name:
             if good:
                 return dataclasses.replace(main, solve_s=solve_s, source=self.name)

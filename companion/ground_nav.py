@@ -7,6 +7,11 @@ with the extra ORB corners place recognition uses (groundstation.place.features:
 ORB), the frame's pose covariance and the mean specific force of the last second, over the
 ground link (groundstation.link.GroundLinkClient: a bounded queue, never blocking).
 
+With `images` (the mission: the ground station maps as well as localises) each keyframe sent
+is followed by its cam0 image, and every frame pair of the mapping stereo cameras (cam1, cam2)
+by both images with cam0's VO pose at their stamp (the pair is triggered on cam0's time grid),
+as IMAGE messages: what the mapper needs for the metric scale, the dense map and the texture.
+
 In: the ground station's POSE for each keyframe, T_map_body in the map's frame. The companion
 fits the local-to-map transform T_map_local, a rotation about the vertical and a translation
 (both frames are NED, gravity-aligned, metric), to its first `align_fixes` accepted poses
@@ -54,6 +59,8 @@ class GroundNavConfig:
     min_sigma_rad: float = math.radians(0.3)
     max_align_spread_m: float = 0.3  # the fixes' transforms must agree this well, else it starts again
     rebase: bool = True              # move the filter (and so the FCU) into the map's frame at alignment
+    images: bool = False             # send the keyframes' cam0 images and the stereo pairs (IMAGE)
+    stereo: tuple[str, str] = ("cam1", "cam2")
 
 
 @dataclass
@@ -68,6 +75,9 @@ class GroundNavStats:
     unanswered: int = 0              # due with the link down, or after wait_s
     waits_s: list = field(default_factory=list)
     alignments: int = 0
+    images_sent: int = 0
+    stereo_pairs_sent: int = 0
+    stereo_unposed: int = 0          # pairs dropped: the VO had no pose at their stamp
 
 
 class GroundNav:
@@ -85,11 +95,41 @@ class GroundNav:
         self.T_map_local: np.ndarray | None = None
         self.rebased = False                          # the filter's world is the map's
         self.fix_rows: list[tuple[float, np.ndarray, bool]] = []   # (stamp s, T_map_body, applied)
+        self._stereo: dict[int, dict[str, np.ndarray]] = {}      # stamp -> camera -> image, waiting for cam0's pose
+        self.link_down = False        # a fault injector's, in simulation time: nothing goes out, nothing comes in
 
     # ------------------------------------------------------------------ out
+    def on_other_frame(self, frame) -> None:
+        """A frame of another camera: kept until cam0's frame of the same stamp has its VO pose."""
+        if self.cfg.images and frame.camera in self.cfg.stereo:
+            self._stereo.setdefault(frame.t_ns, {})[frame.camera] = frame.image
+            while len(self._stereo) > 8:
+                del self._stereo[min(self._stereo)]
+
+    def _send_stereo(self, frame, res) -> None:
+        for t in [t for t in self._stereo if t < frame.t_ns]:
+            del self._stereo[t]                       # cam0 never had that stamp
+        pair = self._stereo.pop(frame.t_ns, None)
+        if pair is None or len(pair) < 2:
+            return
+        if res.T_wc is None:
+            self.stats.stereo_unposed += 1
+            return
+        from companion.euroc import encode_png
+        from groundstation.link import ImageFrame
+        now = self.node.t_us * 1000
+        for cam in self.cfg.stereo:
+            self.client.send_image(ImageFrame(cam, frame.t_ns, encode_png(pair[cam]), res.T_wc), now)
+        self.stats.stereo_pairs_sent += 1
+
     def on_frame(self, frame, res) -> None:
         """After the VO ran on a frame: if it made a keyframe of it and the period has passed, send it."""
         from companion.keyframes import record_from_vo
+        if self.link_down:
+            self._stereo.clear()
+            return
+        if self.cfg.images:
+            self._send_stereo(frame, res)
         vo = self.node.vo
         if not vo.keyframes or frame.t_ns < self._next_send_ns:
             return
@@ -102,6 +142,12 @@ class GroundNav:
         rec = record_from_vo(vo, kf, self.vehicle, extra_px=px if len(px) else None, extra_desc=desc if len(px) else None,
                              accel_body_mps2=accel, cov=res.cov, camera=self.node.cfg.camera)
         self.client.send_keyframe(rec, now_ns=self.node.t_us * 1000)
+        if self.cfg.images:
+            from companion.euroc import encode_png
+            from groundstation.link import ImageFrame
+            self.client.send_image(ImageFrame(frame.camera, frame.t_ns, encode_png(frame.image), res.T_wc),
+                                   self.node.t_us * 1000)
+            self.stats.images_sent += 1
         self._pending[kf.id] = kf.t_ns
         self.stats.sent += 1
         self._next_send_ns = frame.t_ns + int(self.cfg.period_s * 1e9)
@@ -109,6 +155,8 @@ class GroundNav:
     # ------------------------------------------------------------------ in
     def _collect(self) -> None:
         for p in self.client.poses():
+            if self.link_down:
+                continue                              # lost with the link
             if p.keyframe_id not in self._pending:
                 self.stats.late += 1                  # its keyframe was given up already
                 continue
@@ -125,7 +173,7 @@ class GroundNav:
             if t_ns < t_k + lat:
                 break
             ans = self._answers.pop(kid, None)
-            if ans is None and self.client.connected and self.cfg.wait_s > 0:
+            if ans is None and self.client.connected and self.cfg.wait_s > 0 and not self.link_down:
                 w0 = time.monotonic()
                 while ans is None and self.client.connected and time.monotonic() - w0 < self.cfg.wait_s:
                     time.sleep(0.001)
@@ -230,4 +278,5 @@ class GroundNav:
         return {"sent": s.sent, "answered": s.answered, "accepted": s.accepted, "refused": s.refused,
                 "applied": s.applied, "rejected_by_filter": s.rejected_by_filter, "late": s.late,
                 "unanswered": s.unanswered, "aligned": self.T_map_local is not None, "rebased": self.rebased,
-                "wait_s_max": float(w.max()), "link": self.client.summary()}
+                "wait_s_max": float(w.max()), "images_sent": s.images_sent, "stereo_pairs_sent": s.stereo_pairs_sent,
+                "stereo_unposed": s.stereo_unposed, "link": self.client.summary()}

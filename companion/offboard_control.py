@@ -282,6 +282,18 @@ class OffboardControlNode:
                                                      1_000_000 // self.cfg.telemetry_hz, 0, 0, 0, 0, 0))
 
     # ------------------------------------------------------------------ rotor failure
+    def replan(self, plan: ReferencePlan) -> bool:
+        """Follow `plan` from now on, begun where the vehicle is (the mission's next leg); False if
+        the node is not following (yet, or any more) or has no state."""
+        st = self.state()
+        if self.phase != "follow" or st is None:
+            return False
+        self.plan = plan
+        self.reference = plan.begin(self.t_s, st)
+        self.finished_s = None
+        log.info("t = %.2f s: a new plan", self.t_s)
+        return True
+
     def declare_rotor_failure(self) -> None:
         """One rotor lost: the hexacopter's envelope is the four rotors that still carry the
         collective, (n - 2) / n of the total (paper Table 1: 66 %; the opposite rotor only

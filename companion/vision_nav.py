@@ -286,6 +286,8 @@ class VisionNavNode:
             if f.camera == self.cfg.camera:
                 self._frames.append(f)
                 self.stats.frames += 1
+            elif self.ground is not None:
+                self.ground.on_other_frame(f)          # the mapping cameras, for the ground station
         self._process_frames()
 
     def _request_streams(self) -> None:

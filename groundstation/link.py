@@ -33,7 +33,18 @@ Types and payloads:
                  sR|t, row-major, from the vehicle's VO world - the frame of its keyframes'
                  T_world_cam - into the map frame, the VO scale's correction included; zeros while
                  unknown); t_ns is the keyframe's
-    4 HEARTBEAT  either way, empty payload: the link is alive (sent every HEARTBEAT_S of wall time)
+    4 HEARTBEAT  either way, empty payload: the link is alive (sent every HEARTBEAT_S of wall time,
+                 and by a vehicle whenever its simulation time has advanced CLOCK_STEP_S since its
+                 last one: t_ns is then its clock, and everything it sent before is stamped no later)
+    5 IMAGE      vehicle -> ground: a camera frame for the mapper (the keyframes' cam0 images for
+                 the texture, the stereo pair for scale and the dense map): uint32 n, n bytes of
+                 UTF-8 JSON {"camera": "cam1", "t_ns": the frame's stamp, "T_world_cam0": 16
+                 floats (cam0's VO pose at that stamp, row-major, VO units) or null}, then the
+                 image as PNG (8-bit grey)
+    6 PLAN       ground -> vehicle: UTF-8 JSON {"id": int, "kind": "cao", "frame": "map",
+                 "due_ns": simulation time from which the vehicle flies it, "waypoints_ned_m":
+                 [[n, e, d], ...] in the map frame, "yaw_rad": the heading to hold at the end,
+                 "speed_mps": float, "land_ns": when to land (-1: not said)}; t_ns is due_ns
 
 A receiver resynchronises on the magic after any bad frame; each bad frame is counted by its
 kind (crc, version, type, length, payload), never raised. Queues are bounded and drop their
@@ -68,11 +79,13 @@ VERSION = 1
 HEADER = struct.Struct("<4sBBHIqI")          # magic, version, type, flags, seq, t_ns, n
 CRC = struct.Struct("<I")
 MAX_PAYLOAD = 4 << 20
-MSG_HELLO, MSG_KEYFRAME, MSG_POSE, MSG_HEARTBEAT = 1, 2, 3, 4
-MSG_NAMES = {MSG_HELLO: "HELLO", MSG_KEYFRAME: "KEYFRAME", MSG_POSE: "POSE", MSG_HEARTBEAT: "HEARTBEAT"}
+MSG_HELLO, MSG_KEYFRAME, MSG_POSE, MSG_HEARTBEAT, MSG_IMAGE, MSG_PLAN = 1, 2, 3, 4, 5, 6
+MSG_NAMES = {MSG_HELLO: "HELLO", MSG_KEYFRAME: "KEYFRAME", MSG_POSE: "POSE", MSG_HEARTBEAT: "HEARTBEAT",
+             MSG_IMAGE: "IMAGE", MSG_PLAN: "PLAN"}
 POSE_FORMAT = struct.Struct("<qB3xI16d36d16d")
 POSE_ACCEPTED, POSE_REFUSED, POSE_DROPPED = 0, 1, 2     # dropped: the ground station fell behind
 HEARTBEAT_S = 1.0
+CLOCK_STEP_S = 0.05
 
 
 class LinkError(SflyError):
@@ -149,21 +162,28 @@ class Parser:
 class Hello:
     vehicle: str
     sysid: int
-    camera: dict          # name, width, height, intrinsics, distortion, T_body_cam
+    camera: dict          # name, width, height, intrinsics, distortion, T_body_cam (rate_hz optional)
+    stereo: tuple = ()    # the mapping stereo pair's two camera dicts, when the vehicle sends IMAGEs
 
     def to_bytes(self) -> bytes:
-        return json.dumps({"vehicle": self.vehicle, "sysid": self.sysid, "camera": self.camera}).encode()
+        d = {"vehicle": self.vehicle, "sysid": self.sysid, "camera": self.camera}
+        if self.stereo:
+            d["stereo"] = list(self.stereo)
+        return json.dumps(d).encode()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> Hello:
         try:
             d = json.loads(data.decode())
-            cam = d["camera"]
-            for k in ("name", "width", "height", "intrinsics", "distortion", "T_body_cam"):
-                cam[k]
-            if len(cam["intrinsics"]) != 4 or len(cam["T_body_cam"]) != 16:
-                raise ValueError("camera intrinsics need 4 figures and T_body_cam 16")
-            return cls(str(d["vehicle"]), int(d["sysid"]), cam)
+            cams = [d["camera"], *d.get("stereo", [])]
+            if len(cams) not in (1, 3):
+                raise ValueError("stereo needs two cameras")
+            for cam in cams:
+                for k in ("name", "width", "height", "intrinsics", "distortion", "T_body_cam"):
+                    cam[k]
+                if len(cam["intrinsics"]) != 4 or len(cam["T_body_cam"]) != 16:
+                    raise ValueError("camera intrinsics need 4 figures and T_body_cam 16")
+            return cls(str(d["vehicle"]), int(d["sysid"]), cams[0], tuple(cams[1:]))
         except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise LinkError(f"HELLO: not a vehicle's hello ({type(exc).__name__}: {exc})") from None
 
@@ -172,7 +192,16 @@ class Hello:
         """The HELLO camera of a companion.euroc.CameraInfo (or airframes' CameraSpec via camera_info)."""
         return {"name": info.name, "width": int(info.width), "height": int(info.height),
                 "intrinsics": [float(x) for x in info.intrinsics], "distortion": [float(x) for x in info.distortion],
-                "T_body_cam": [float(x) for x in np.asarray(info.T_BS, float).reshape(16)]}
+                "T_body_cam": [float(x) for x in np.asarray(info.T_BS, float).reshape(16)],
+                "rate_hz": float(info.rate_hz)}
+
+    @staticmethod
+    def camera_info(d: dict):
+        """A HELLO camera dict back into a companion.euroc.CameraInfo."""
+        from companion.euroc import CameraInfo
+        return CameraInfo(d["name"], int(d["width"]), int(d["height"]), float(d.get("rate_hz", 30.0)),
+                          tuple(d["intrinsics"]), tuple(d["distortion"]),
+                          np.asarray(d["T_body_cam"], float).reshape(4, 4), "received over the ground link")
 
 
 @dataclass(frozen=True)
@@ -211,6 +240,82 @@ class PoseUpdate:
         return cls(kid, m.t_ns, status, inliers, T if ok else None, C if ok else None, S if S[3, 3] == 1.0 else None)
 
 
+@dataclass(frozen=True)
+class ImageFrame:
+    """An IMAGE: one camera frame for the mapper, as PNG."""
+    camera: str
+    t_ns: int
+    png: bytes
+    T_world_cam0: np.ndarray | None = None     # (4, 4) cam0's VO pose at t_ns, VO units
+
+    def to_bytes(self) -> bytes:
+        T = None if self.T_world_cam0 is None else [float(x) for x in np.asarray(self.T_world_cam0, float).reshape(16)]
+        head = json.dumps({"camera": self.camera, "t_ns": int(self.t_ns), "T_world_cam0": T}).encode()
+        return struct.pack("<I", len(head)) + head + self.png
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> ImageFrame:
+        try:
+            (n,) = struct.unpack_from("<I", data)
+            if not 0 < n <= len(data) - 4:
+                raise ValueError(f"header of {n} bytes in a payload of {len(data)}")
+            d = json.loads(data[4:4 + n].decode())
+            T = d["T_world_cam0"]
+            if T is not None:
+                T = np.asarray(T, float).reshape(4, 4)
+                if not np.all(np.isfinite(T)):
+                    raise ValueError("T_world_cam0 not finite")
+            png = bytes(data[4 + n:])
+            if not png.startswith(b"\x89PNG\r\n\x1a\n"):
+                raise ValueError("not a PNG image")
+            return cls(str(d["camera"]), int(d["t_ns"]), png, T)
+        except (struct.error, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise LinkError(f"IMAGE: not a camera frame ({type(exc).__name__}: {exc})") from None
+
+    def image(self) -> np.ndarray:
+        import cv2
+        img = cv2.imdecode(np.frombuffer(self.png, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 2 or img.dtype != np.uint8:
+            raise LinkError(f"IMAGE {self.camera} at {self.t_ns} ns: not an 8-bit grey PNG")
+        return img
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A PLAN: where the ground station sends a vehicle (CAO's surveillance pose, through its path)."""
+    id: int
+    kind: str
+    due_ns: int
+    waypoints_ned_m: np.ndarray                # (n, 3) map frame
+    yaw_rad: float
+    speed_mps: float
+    land_ns: int = -1                          # land then (-1: not said)
+    frame: str = "map"
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({"id": int(self.id), "kind": self.kind, "frame": self.frame, "due_ns": int(self.due_ns),
+                           "land_ns": int(self.land_ns),
+                           "waypoints_ned_m": np.asarray(self.waypoints_ned_m, float).round(6).tolist(),
+                           "yaw_rad": float(self.yaw_rad), "speed_mps": float(self.speed_mps)}).encode()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Plan:
+        try:
+            d = json.loads(data.decode())
+            w = np.asarray(d["waypoints_ned_m"], float).reshape(-1, 3)
+            if not len(w) or not np.all(np.isfinite(w)):
+                raise ValueError("no finite waypoints")
+            speed = float(d["speed_mps"])
+            if not 0.0 < speed <= 10.0:
+                raise ValueError(f"speed {speed} m/s out of (0, 10]")
+            if d["frame"] != "map":
+                raise ValueError(f"frame {d['frame']!r} (only 'map')")
+            return cls(int(d["id"]), str(d["kind"]), int(d["due_ns"]), w, float(d["yaw_rad"]), speed,
+                       int(d.get("land_ns", -1)), "map")
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise LinkError(f"PLAN: not a plan ({type(exc).__name__}: {exc})") from None
+
+
 # ------------------------------------------------------------------------------- URLs
 
 def parse_url(url: str, *, listen: bool) -> tuple[str, int]:
@@ -247,6 +352,10 @@ class DropQueue:
     def get(self):
         with self._lock:
             return self._q.popleft() if self._q else None
+
+    def peek(self):
+        with self._lock:
+            return self._q[0] if self._q else None
 
     def drain(self) -> list:
         with self._lock:
@@ -318,8 +427,11 @@ class ClientStats:
     connects: int = 0
     disconnects: int = 0
     keyframes_sent: int = 0
+    images_sent: int = 0
     poses_received: int = 0
+    plans_received: int = 0
     bad_poses: int = 0
+    bad_plans: int = 0
     parser_drops: dict = field(default_factory=dict)
     send_dropped: int = 0
     receive_dropped: int = 0
@@ -327,9 +439,11 @@ class ClientStats:
 
 class GroundLinkClient:
     """A vehicle's end of the ground link (`tcp:HOST:PORT`): a thread that connects (and
-    reconnects every `retry_s` after the link drops), says HELLO, sends the keyframes queued with
-    `send_keyframe` (a bounded queue, the oldest dropped), and queues the POSE answers for
-    `poses()`. Never blocks the caller; never raises after construction (a bad URL raises)."""
+    reconnects every `retry_s` after the link drops), says HELLO, sends the keyframes and images
+    queued with `send_keyframe` / `send_image` (a bounded queue, the oldest dropped), tells its
+    simulation time (`set_time`) every CLOCK_STEP_S of it, and queues the POSE answers for
+    `poses()` and the PLANs for `plans()`. Never blocks the caller; never raises after
+    construction (a bad URL raises)."""
 
     def __init__(self, url: str, hello: Hello, *, queue: int = 4, retry_s: float = 0.5):
         self.host, self.port = parse_url(url, listen=False)
@@ -337,8 +451,10 @@ class GroundLinkClient:
         self.hello = hello
         self.retry_s = float(retry_s)
         self.clock_ns = 0
+        self._told_ns = -1                     # the clock last sent in a HEARTBEAT
         self._out = DropQueue(queue)
         self._in = DropQueue(64)
+        self._plans = DropQueue(16)
         self.stats = ClientStats()
         self._stop = threading.Event()
         self._connected = threading.Event()
@@ -358,8 +474,22 @@ class GroundLinkClient:
         return self._connected.wait(timeout_s)
 
     def set_time(self, t_ns: int) -> None:
-        """The vehicle's simulation time now (HELLO and HEARTBEAT carry it)."""
-        self.clock_ns = max(self.clock_ns, int(t_ns))
+        """The vehicle's simulation time now (HELLO and HEARTBEAT carry it; a HEARTBEAT goes out
+        whenever it has advanced CLOCK_STEP_S since the last)."""
+        if t_ns > self.clock_ns:
+            self.clock_ns = int(t_ns)
+            if self.clock_ns - self._told_ns >= CLOCK_STEP_S * 1e9:
+                self._wake()
+
+    def send_image(self, frame: ImageFrame, now_ns: int | None = None) -> None:
+        """Queue an ImageFrame, stamped with the vehicle's time now (default: its clock)."""
+        t_ns = max(self.clock_ns, self.clock_ns if now_ns is None else int(now_ns))
+        self.set_time(t_ns)
+        self._out.put((MSG_IMAGE, t_ns, frame.to_bytes()))
+        self._wake()
+
+    def plans(self) -> list[Plan]:
+        return self._plans.drain()
 
     def send_keyframe(self, record, now_ns: int | None = None) -> None:
         """Queue a KeyframeRecord (or raw payload bytes), stamped with the vehicle's time now
@@ -368,8 +498,9 @@ class GroundLinkClient:
             t_ns, data = (self.clock_ns if now_ns is None else now_ns), bytes(record)
         else:
             t_ns, data = (record.t_ns if now_ns is None else now_ns), record.to_bytes()
+        t_ns = max(int(t_ns), self.clock_ns)     # stamps never go back: a HEARTBEAT's clock covers all before it
         self.set_time(t_ns)
-        self._out.put((int(t_ns), data))
+        self._out.put((MSG_KEYFRAME, int(t_ns), data))
         self._wake()
 
     def poses(self) -> list[PoseUpdate]:
@@ -418,11 +549,16 @@ class GroundLinkClient:
                     conn = None
                     next_try = now + self.retry_s
             if conn is not None:
+                clock = self.clock_ns                 # read before the queue: all it covers is queued
                 while (item := self._out.get()) is not None:
-                    conn.send(MSG_KEYFRAME, item[1], item[0])
-                    self.stats.keyframes_sent += 1
-                if now - last_beat >= HEARTBEAT_S:
-                    conn.send(MSG_HEARTBEAT, b"", self.clock_ns)
+                    conn.send(item[0], item[2], item[1])
+                    if item[0] == MSG_KEYFRAME:
+                        self.stats.keyframes_sent += 1
+                    else:
+                        self.stats.images_sent += 1
+                if now - last_beat >= HEARTBEAT_S or clock - self._told_ns >= CLOCK_STEP_S * 1e9:
+                    conn.send(MSG_HEARTBEAT, b"", clock)
+                    self._told_ns = clock
                     last_beat = now
                 self._sel.modify(conn.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.want_write() else 0),
                                  conn)
@@ -468,6 +604,14 @@ class GroundLinkClient:
         self.stats.disconnects += 1
 
     def _on_message(self, m: Message) -> None:
+        if m.type == MSG_PLAN:
+            try:
+                self._plans.put(Plan.from_bytes(m.payload))
+                self.stats.plans_received += 1
+            except LinkError as exc:
+                self.stats.bad_plans += 1
+                log.warning("ground link: %s", exc)
+            return
         if m.type != MSG_POSE:
             return                                   # heartbeats; anything else from a ground station: ignored
         try:
@@ -482,8 +626,10 @@ class GroundLinkClient:
     def summary(self) -> dict:
         s = self.stats
         return {"url": self.url, "connects": s.connects, "disconnects": s.disconnects,
-                "keyframes_sent": s.keyframes_sent, "keyframes_dropped": self._out.dropped + s.send_dropped,
-                "poses_received": s.poses_received, "bad_poses": s.bad_poses, "parser_drops": dict(s.parser_drops)}
+                "keyframes_sent": s.keyframes_sent, "images_sent": s.images_sent,
+                "keyframes_dropped": self._out.dropped + s.send_dropped,
+                "poses_received": s.poses_received, "bad_poses": s.bad_poses, "plans_received": s.plans_received,
+                "bad_plans": s.bad_plans, "parser_drops": dict(s.parser_drops)}
 
 
 # ------------------------------------------------------------------------------- the ground station's side
@@ -495,6 +641,9 @@ class ServerStats:
     keyframes: int = 0
     bad_hellos: int = 0
     bad_keyframes: int = 0
+    images: int = 0
+    bad_images: int = 0
+    plans_sent: int = 0
     unknown_vehicle: int = 0          # a KEYFRAME before any HELLO on its connection, or naming another vehicle
     future_keyframes: int = 0         # stamped later than the vehicle's own clock when it sent it
     stale_keyframes: int = 0          # older than the vehicle's newest (out of order)
@@ -511,9 +660,18 @@ class GroundServer:
     same name) takes its new connection; its queue and state stay. Bad input is counted in
     `stats`, never raised; the other vehicles are served on."""
 
-    def __init__(self, url: str, handle: Callable, *, queue: int = 2, max_future_s: float = 0.5):
+    def __init__(self, url: str, handle: Callable, *, queue: int = 2, max_future_s: float = 0.5,
+                 ready: Callable | None = None, on_keyframe: Callable | None = None,
+                 on_image: Callable | None = None, on_clock: Callable | None = None):
+        """`handle(hello, record)` answers a keyframe (None: no answer). For a run in simulation
+        time (the mission) the worker instead takes, of the vehicles' oldest queued keyframes, the
+        one of the earliest message stamp for which `ready(name, record, t_ns)` holds, and the IO
+        thread hands every keyframe and image as it arrives to `on_keyframe(name, record, t_ns)` /
+        `on_image(name, ImageFrame, t_ns)` and each vehicle's clock to `on_clock(name, t_ns)`
+        (t_ns: the message's stamp; a vehicle's connection lost: on_clock(name, None))."""
         host, port = parse_url(url, listen=True)
         self.handle = handle
+        self.ready, self.on_keyframe, self.on_image, self.on_clock = ready, on_keyframe, on_image, on_clock
         self.max_future_ns = int(max_future_s * 1e9)
         self._lsock = socket.create_server((host, port), reuse_port=False)
         self._lsock.setblocking(False)
@@ -621,9 +779,12 @@ class GroundServer:
                 pass
             for k, v in c.parser.drops.items():
                 self.stats.parser_drops[k] = self.stats.parser_drops.get(k, 0) + v
-            if name is not None and self._conn_of.get(name) is c:
+            lost = name is not None and self._conn_of.get(name) is c
+            if lost:
                 del self._conn_of[name]
         c.close()
+        if lost and self.on_clock is not None:
+            self.on_clock(name, None)
 
     def _on_message(self, c: _Conn, m: Message) -> None:
         from companion.keyframes import KeyframeError, KeyframeRecord
@@ -641,11 +802,28 @@ class GroundServer:
                 self._queues.setdefault(h.vehicle, DropQueue(self._queue_len))
                 self._clock[h.vehicle] = max(self._clock.get(h.vehicle, 0), m.t_ns)
             self.stats.hellos += 1
+            if self.on_clock is not None:
+                self.on_clock(h.vehicle, self._clock[h.vehicle])
             return
         name = self._conns.get(c)
         if m.type == MSG_HEARTBEAT:
             if name is not None:
                 self._clock[name] = max(self._clock.get(name, 0), m.t_ns)
+                if self.on_clock is not None:
+                    self.on_clock(name, self._clock[name])
+            return
+        if m.type == MSG_IMAGE:
+            if name is None:
+                self.stats.unknown_vehicle += 1
+                return
+            try:
+                img = ImageFrame.from_bytes(m.payload)
+            except LinkError:
+                self.stats.bad_images += 1
+                return
+            self.stats.images += 1
+            if self.on_image is not None:
+                self.on_image(name, img, m.t_ns)
             return
         if m.type != MSG_KEYFRAME:
             self.stats.parser_drops["unexpected"] = self.stats.parser_drops.get("unexpected", 0) + 1
@@ -672,28 +850,61 @@ class GroundServer:
             return
         self._newest[name] = rec.t_ns
         self.stats.keyframes += 1
+        if self.on_keyframe is not None:
+            self.on_keyframe(name, rec, m.t_ns)
         with self._work:
             q = self._queues[name]
             before = q.dropped
-            q.put(rec)
+            q.put((rec, m.t_ns))
             self.stats.dropped_behind += q.dropped - before
             self._work.notify()
 
     # ---- the localiser's thread
 
     def _next(self):
-        """The next keyframe, vehicles in turn (round robin over those with work)."""
+        """The next keyframe: vehicles in turn (round robin over those with work), or with `ready`
+        the earliest ready one."""
         names = sorted(self._queues)
         if not names:
             return None
+        if self.ready is not None:
+            best = None
+            for name in names:
+                head = self._queues[name].peek()
+                if head is not None and (best is None or (head[1], name) < (best[1][1], best[0])) \
+                        and self.ready(name, *head):
+                    best = (name, head)
+            if best is None:
+                return None
+            return best[0], self._queues[best[0]].get()
         start = self._rr
         for i in range(len(names)):
             name = names[(start + i) % len(names)]
-            rec = self._queues[name].get()
-            if rec is not None:
+            item = self._queues[name].get()
+            if item is not None:
                 self._rr = (start + i + 1) % len(names)
-                return name, rec
+                return name, item
         return None
+
+    def notify(self) -> None:
+        """Something `ready` depends on has changed: look at the queues again."""
+        with self._work:
+            self._work.notify_all()
+
+    def send_plan(self, name: str, plan: Plan) -> bool:
+        """A PLAN to a vehicle's current connection; False if it has none."""
+        with self._lock:
+            c = self._conn_of.get(name)
+            if c is None or c.closed:
+                return False
+            c.send(MSG_PLAN, plan.to_bytes(), plan.due_ns)
+            self.stats.plans_sent += 1
+        self._wake()
+        return True
+
+    def clocks(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._clock)
 
     def _work_loop(self) -> None:
         while not self._stop.is_set():
@@ -705,9 +916,9 @@ class GroundServer:
                 if item is None:
                     return
                 hello = self._hello[item[0]]
-            name, rec = item
+            name, (rec, _t_msg) = item
             try:
-                ans = self.handle(hello, rec)
+                ans = self.handle(hello, rec, _t_msg) if self.ready is not None else self.handle(hello, rec)
             except SflyError as exc:
                 log.warning("ground station: %s keyframe %d: %s", name, rec.id, exc)
                 ans = PoseUpdate(rec.id, rec.t_ns, POSE_REFUSED)
@@ -724,6 +935,7 @@ class GroundServer:
         s = self.stats
         return {"connections": s.connections, "vehicles": sorted(self._hello), "keyframes": s.keyframes,
                 "answered": dict(self.answered), "dropped_behind": s.dropped_behind, "bad_hellos": s.bad_hellos,
-                "bad_keyframes": s.bad_keyframes, "unknown_vehicle": s.unknown_vehicle,
+                "bad_keyframes": s.bad_keyframes, "images": s.images, "bad_images": s.bad_images,
+                "plans_sent": s.plans_sent, "unknown_vehicle": s.unknown_vehicle,
                 "future_keyframes": s.future_keyframes, "stale_keyframes": s.stale_keyframes,
                 "parser_drops": dict(s.parser_drops)}

@@ -81,7 +81,8 @@ def open_map(path: Path | str) -> sqlite3.Connection:
     if not path.is_file():
         raise MapFileError(f"{path}: no such map file")
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        # read-only, so one thread may build the reader and another query it (the live ground station)
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, check_same_thread=False)
         meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
     except sqlite3.DatabaseError as exc:
         raise MapFileError(f"{path}: not an sfly-hil map ({exc})") from None
@@ -92,9 +93,15 @@ def open_map(path: Path | str) -> sqlite3.Connection:
     return con
 
 
+SPARSE_TABLES = ("loop_closures", "observations", "landmarks", "features", "keyframes", "vehicles")
+
+
 def write_sparse(con: sqlite3.Connection, m, kind_of) -> dict[int, int]:
-    """The SparseMap `m` (after the bundle adjustment) into the file; returns global keyframe index ->
-    keyframes.id. `kind_of(closure)` -> 'within' or 'between'."""
+    """The SparseMap `m` (after the bundle adjustment) into the file, in place of a sparse map it
+    held (a live map is built again as it grows; the place index is kept); returns global keyframe
+    index -> keyframes.id. `kind_of(closure)` -> 'within' or 'between'."""
+    for table in SPARSE_TABLES:
+        con.execute(f"DELETE FROM {table}")
     for vi, v in enumerate(m.vehicles):
         c = v.cam0
         con.execute("INSERT INTO vehicles VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",

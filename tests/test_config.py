@@ -54,3 +54,19 @@ def test_bad_files_name_what_is_wrong(tmp_path, text, message):
 def test_missing_file(tmp_path):
     with pytest.raises(ScenarioError, match="not found"):
         load_scenario(tmp_path / "nope.toml")
+
+
+def test_mission_faults_are_checked(tmp_path):
+    p = tmp_path / "faults.toml"
+    p.write_text('[[faults]]\nkind = "ground_link_cut"\nvehicle = 2\nt_s = 30.0\nduration_s = 20.0\n'
+                 '[[faults]]\nkind = "rotor"\nvehicle = 1\nt_s = 40.0\nmotor = 3\n')
+    sc = load_scenario(p)
+    assert [(f.kind, f.vehicle) for f in sc.faults] == [("ground_link_cut", 2), ("rotor", 1)]
+    assert sc.to_dict()["faults"][1]["motor"] == 3
+    for bad, says in (('kind = "meteor"\nvehicle = 1\nt_s = 1.0', "unknown kind 'meteor'"),
+                      ('kind = "rotor"\nvehicle = 0\nt_s = 1.0', "vehicle 0"),
+                      ('kind = "rotor"\nvehicle = 1\nt_s = 1.0\nmotor = 0', "motor 0"),
+                      ('kind = "rotor"\nvehicle = 1\nt_s = 1.0\ncolour = 2', "unknown key 'colour'")):
+        p.write_text("[[faults]]\n" + bad + "\n")
+        with pytest.raises(ScenarioError, match=says):
+            load_scenario(p)

@@ -235,3 +235,90 @@ def test_bad_input_is_counted_and_the_others_are_served(server):
     finally:
         raw.close()
         good.close()
+
+
+# ----------------------------------------------------------------------------------------- the mission's messages
+
+def _png(h=6, w=8, v=0):
+    from companion.euroc import encode_png
+    return encode_png(np.full((h, w), v, np.uint8))
+
+
+def test_image_and_plan_payloads_round_trip_and_refusals():
+    from groundstation.link import ImageFrame, Plan
+    T = np.eye(4)
+    T[:3, 3] = (1.0, 2.0, 3.0)
+    f = ImageFrame("cam1", 123, _png(v=7), T)
+    g = ImageFrame.from_bytes(f.to_bytes())
+    assert (g.camera, g.t_ns) == ("cam1", 123) and np.array_equal(g.T_world_cam0, T)
+    assert g.image().shape == (6, 8) and int(g.image()[0, 0]) == 7
+    assert ImageFrame.from_bytes(ImageFrame("cam0", 1, _png()).to_bytes()).T_world_cam0 is None
+    for bad in (b"", b"\x05\x00\x00\x00{}", f.to_bytes()[:-len(_png(v=7))] + b"not a png",
+                (100).to_bytes(4, "little") + b"{}"):
+        with pytest.raises(LinkError, match="IMAGE"):
+            ImageFrame.from_bytes(bad)
+    p = Plan(2, "cao", 5_000_000_000, np.array([[0.0, 0.0, -4.0], [3.0, 1.0, -6.0]]), 0.5, 1.0, land_ns=9)
+    q = Plan.from_bytes(p.to_bytes())
+    assert (q.id, q.kind, q.due_ns, q.land_ns, q.speed_mps) == (2, "cao", 5_000_000_000, 9, 1.0)
+    assert np.allclose(q.waypoints_ned_m, p.waypoints_ned_m)
+    for bad in (b"{", b'{"id": 1}', p.to_bytes().replace(b'"map"', b'"world"'),
+                p.to_bytes().replace(b'"speed_mps": 1.0', b'"speed_mps": -1')):
+        with pytest.raises(LinkError, match="PLAN"):
+            Plan.from_bytes(bad)
+
+
+def test_hello_with_the_stereo_pair():
+    cam1, cam2 = dict(CAM, name="cam1"), dict(CAM, name="cam2", rate_hz=3.0)
+    h = Hello.from_bytes(Hello("mav1", 1, CAM, (cam1, cam2)).to_bytes())
+    assert [c["name"] for c in h.stereo] == ["cam1", "cam2"]
+    assert Hello.camera_info(h.stereo[1]).rate_hz == 3.0
+    with pytest.raises(LinkError):
+        Hello.from_bytes(Hello("mav1", 1, CAM, (cam1,)).to_bytes())
+
+
+def test_simulation_time_mode_orders_by_stamp_and_waits_for_ready():
+    """The mission's server: keyframes handled in stamp order across vehicles once `ready`;
+    every keyframe, image and clock reported as it arrives; a vehicle's clock covers all it sent
+    before; plans reach their vehicle."""
+    from groundstation.link import ImageFrame, Plan
+    gate = {"open_ns": 0}
+    seen, arrived, clocks = [], [], {}
+
+    def handle(hello, rec, t_msg):
+        seen.append((hello.vehicle, rec.id, t_msg))
+        return PoseUpdate(rec.id, rec.t_ns, POSE_REFUSED)
+
+    s = GroundServer("tcpin:127.0.0.1:0", handle, queue=100, ready=lambda n, r, t: t <= gate["open_ns"],
+                     on_keyframe=lambda n, r, t: arrived.append(("kf", n, r.id, t)),
+                     on_image=lambda n, f, t: arrived.append(("img", n, f.camera, t)),
+                     on_clock=lambda n, t: clocks.__setitem__(n, t))
+    clients = [GroundLinkClient(s.url, Hello(f"mav{k}", k, CAM), queue=100) for k in (1, 2)]
+    try:
+        assert all(c.wait_connected(10) for c in clients)
+        # mav2 sends its keyframes first, stamped later than mav1's
+        for i in (1, 2):
+            clients[1].send_keyframe(kf("mav2", i), now_ns=(10 + i) * 10**9)
+        for i in (1, 2):
+            clients[0].send_keyframe(kf("mav1", i), now_ns=i * 10**9)
+            clients[0].send_image(ImageFrame("cam0", i * 10**9, _png()))
+        clients[0].set_time(3 * 10**9)
+        assert wait_for(lambda: clocks.get("mav1") == 3 * 10**9 and len(arrived) == 6)
+        assert seen == []                                    # nothing ready yet
+        gate["open_ns"] = 20 * 10**9
+        s.notify()
+        assert wait_for(lambda: len(seen) == 4)
+        assert [(v, i) for v, i, _ in seen] == [("mav1", 1), ("mav1", 2), ("mav2", 1), ("mav2", 2)]
+        assert [t for _, _, t in seen] == [10**9, 2 * 10**9, 11 * 10**9, 12 * 10**9]
+        # a stamp never goes back: a keyframe sent after the clock was told takes the clock's time
+        clients[0].send_keyframe(kf("mav1", 3), now_ns=10**9)
+        assert wait_for(lambda: len(seen) == 5) and seen[-1][2] == 3 * 10**9
+        assert s.send_plan("mav2", Plan(1, "cao", 10**9, np.zeros((1, 3)), 0.0, 1.0))
+        assert not s.send_plan("mav9", Plan(1, "cao", 10**9, np.zeros((1, 3)), 0.0, 1.0))
+        assert wait_for(lambda: clients[1].stats.plans_received == 1)
+        assert [p.id for p in clients[1].plans()] == [1] and clients[0].plans() == []
+        clients[0].close()
+        assert wait_for(lambda: clocks.get("mav1", 0) is None)   # its link closed
+    finally:
+        for c in clients[1:]:
+            c.close()
+        s.close()

@@ -411,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_fly)
 
     from tools import cao as cao_cli, groundstation as groundstation_cli, localise as localise_cli, map as map_cli, \
-        params_cli
+        mission as mission_cli, params_cli
+    mission_cli.register(sub)
     map_cli.register(sub)
     cao_cli.register(sub)
     localise_cli.register(sub)

@@ -707,6 +707,11 @@ class GroundServer:
         with self._lock:
             return list(self._hello)
 
+    def hello(self, name: str) -> Hello | None:
+        """The vehicle's latest HELLO (None: it has not said one)."""
+        with self._lock:
+            return self._hello.get(name)
+
     def close(self) -> None:
         self._stop.set()
         with self._work:

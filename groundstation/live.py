@@ -149,7 +149,7 @@ class LiveStation:
         box = self.inbox.get(name)
         if box is not None:
             return box
-        hello = self.server._hello.get(name)
+        hello = self.server.hello(name)
         if hello is None:
             return None
         folder = self.out / "received" / name

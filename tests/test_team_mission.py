@@ -71,17 +71,52 @@ def namespaces():
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
+GCS_LISTENER = """
+import json, os, sys, time
+from pymavlink import mavutil
+m = mavutil.mavlink_connection(sys.argv[1], source_system=255)
+seen, kind = {}, None
+t_end = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < t_end:
+    msg = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+    if msg is not None and msg.get_srcComponent() == 1:
+        seen[msg.get_srcSystem()] = seen.get(msg.get_srcSystem(), 0) + 1
+        kind = msg.type
+        open(sys.argv[2] + ".part", "w").write(json.dumps({"heartbeats": seen, "type": kind}))
+        os.replace(sys.argv[2] + ".part", sys.argv[2])
+"""
+
+
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
-    out = tmp_path_factory.mktemp("mission") / "run"
-    o = MissionOptions(vehicles=1, survey="pads", gcs_url="udpout:127.0.0.1:14550", map_time_s=12.0, hold_s=5.0,
+    """The mission, with a GCS (pymavlink, as MAVProxy listens) on the vehicles' UDP port beside it."""
+    import sys
+    from conftest import free_port
+    root = tmp_path_factory.mktemp("mission")
+    out = root / "run"
+    port = free_port()
+    o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=12.0, hold_s=5.0,
                        build_every_s=20.0)
     with namespaces() as ns:
-        if ns is not None:
-            s = run_mission(out, o, prefix=ns["prefix"], listen=f"tcpin:{ns['ground_ip']}:0")
-        else:
-            s = run_mission(out, o)
+        pre = ns["prefix"]("vehicle:1") if ns is not None else []
+        gcs = subprocess.Popen(pre + [sys.executable, "-c", GCS_LISTENER, f"udpin:127.0.0.1:{port}",
+                                      str(root / "gcs.json"), "1500"])
+        try:
+            if ns is not None:
+                s = run_mission(out, o, prefix=ns["prefix"], listen=f"tcpin:{ns['ground_ip']}:0")
+            else:
+                s = run_mission(out, o)
+        finally:
+            gcs.kill()
+            gcs.wait()
     return out, s, ns
+
+
+def test_a_gcs_on_udp_sees_the_vehicle_during_the_mission(mission):
+    out, _, _ = mission
+    got = json.loads((out.parent / "gcs.json").read_text())
+    assert got["heartbeats"].get("1", 0) >= 30, got          # one a second over the whole mission
+    assert got["type"] == 13                                    # MAV_TYPE_HEXAROTOR
 
 
 def test_the_parts_ran_in_namespaces_of_their_own(mission):

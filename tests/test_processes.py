@@ -209,7 +209,8 @@ def test_lockstep_over_network_links(kind, tcp_port, udp_port, tmp_path):
     bridge = Proc(["bridge", "--autopilot", sim_side, "--duration", "3", "--out", str(tmp_path)])
     autopilot = Proc(["autopilot", "--sim", fcu_side, "--gcs", "none"])
     try:
-        assert bridge.p.wait(timeout=120) == 0, "".join(bridge.stderr)
+        # 3000 round trips between two processes: on a loaded machine each waits for a time slice
+        assert bridge.p.wait(timeout=280) == 0, "".join(bridge.stderr)
     finally:
         bridge.stop()
         autopilot.stop()

@@ -31,7 +31,12 @@ def failure_flight(motor: int, redundancy: bool, until_s: float, kind: str = "of
     return sim, v, truth, rpy
 
 
-@pytest.mark.parametrize("motor", [1, 2, 3, 4, 5, 6])
+# The hexagon's symmetry: rotors of one spin direction are images of each other under a turn by
+# 120 deg, so one rotor of each direction (1 and 2) covers the code; the other four are `slow`.
+BY_SYMMETRY = [1, 2] + [pytest.param(m, marks=pytest.mark.slow) for m in (3, 4, 5, 6)]
+
+
+@pytest.mark.parametrize("motor", BY_SYMMETRY)
 def test_hover_through_a_rotor_cut_and_land(motor):
     sim, v, truth, rpy = failure_flight(motor, redundancy=True, until_s=32.0)
     t = truth[:, 0]
@@ -61,7 +66,7 @@ def test_hover_through_a_rotor_cut_and_land(motor):
     assert np.all(motors[sel, motor] == 0.0)
 
 
-@pytest.mark.parametrize("motor", [1, 2, 3, 4, 5, 6])
+@pytest.mark.parametrize("motor", BY_SYMMETRY)
 def test_the_same_cut_without_redundancy_loses_the_vehicle(motor):
     sim, v, truth, rpy = failure_flight(motor, redundancy=False, until_s=CUT_S + 4.0)
     t = truth[:, 0]

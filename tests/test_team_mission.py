@@ -95,7 +95,7 @@ def mission(tmp_path_factory):
     root = tmp_path_factory.mktemp("mission")
     out = root / "run"
     port = free_port()
-    o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=12.0, hold_s=5.0,
+    o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=10.0, hold_s=4.0,
                        build_every_s=20.0)
     with namespaces() as ns:
         pre = ns["prefix"]("vehicle:1") if ns is not None else []

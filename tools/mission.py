@@ -698,7 +698,10 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str) -> int:
             raise MissionError(f"--only {part}: expected vehicle:K with K a number") from None
         if not 1 <= k <= o.vehicles:
             raise MissionError(f"--only {part}: the mission has vehicles 1..{o.vehicles}")
-        parse_url(ground_url, listen=False)
+        if not o.ground:
+            ground_url = None                 # the baseline: no ground station
+        else:
+            parse_url(ground_url, listen=False)
         check_options(dataclasses.replace(o, ground_listen="tcpin:127.0.0.1:0"))
         if (out / f"mav{k}").exists():
             raise MissionError(f"{out / f'mav{k}'} exists: choose another --out or remove it")

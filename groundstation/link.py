@@ -662,7 +662,7 @@ class GroundServer:
 
     def __init__(self, url: str, handle: Callable, *, queue: int = 2, max_future_s: float = 0.5,
                  ready: Callable | None = None, on_keyframe: Callable | None = None,
-                 on_image: Callable | None = None, on_clock: Callable | None = None):
+                 on_image: Callable | None = None, on_clock: Callable | None = None, out_queue: int = 64):
         """`handle(hello, record)` answers a keyframe (None: no answer). For a run in simulation
         time (the mission) the worker instead takes, of the vehicles' oldest queued keyframes, the
         one of the earliest message stamp for which `ready(name, record, t_ns)` holds, and the IO
@@ -671,6 +671,7 @@ class GroundServer:
         (t_ns: the message's stamp; a vehicle's connection lost: on_clock(name, None))."""
         host, port = parse_url(url, listen=True)
         self.handle = handle
+        self._out_queue = int(out_queue)          # frames waiting to be written per connection (oldest dropped)
         self.ready, self.on_keyframe, self.on_image, self.on_clock = ready, on_keyframe, on_image, on_clock
         self.max_future_ns = int(max_future_s * 1e9)
         self._lsock = socket.create_server((host, port), reuse_port=False)
@@ -752,7 +753,7 @@ class GroundServer:
                         s, _ = self._lsock.accept()
                     except OSError:
                         continue
-                    c = _Conn(s)
+                    c = _Conn(s, self._out_queue)
                     with self._lock:
                         self._conns[c] = None
                         self._sel.register(s, selectors.EVENT_READ, c)

@@ -131,7 +131,8 @@ class LiveStation:
         self.server = GroundServer(listen, self.handle, queue=100_000, ready=self.ready,
                                    on_keyframe=lambda n, r, t: self._q.put(("kf", n, r, t)),
                                    on_image=lambda n, f, t: self._q.put(("img", n, f, t)),
-                                   on_clock=lambda n, t: self._q.put(("clock", n, None, t)))
+                                   on_clock=lambda n, t: self._q.put(("clock", n, None, t)),
+                                   out_queue=100_000)       # every answer is awaited: none may be dropped
         self._store = threading.Thread(target=self._store_loop, name="live-inbox", daemon=True)
         self._builder = threading.Thread(target=self._build_loop, name="live-builds", daemon=True)
         self._store.start()

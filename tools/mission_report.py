@@ -85,13 +85,14 @@ def plot_errors(path: Path, tracks: dict, summary: dict) -> Path:
         if len(g):
             axes[1].plot(g[:, 0], g[:, 1], color=c, lw=1.0, label=name)
     for ax in axes:
-        for key, label in (("explore_end_s", "exploration ends"), ("plan_due_s", "CAO paths")):
+        for (key, label), y in zip((("explore_end_s", "exploration ends"), ("plan_due_s", "CAO paths")), (0.95, 0.85)):
             if key in sched:
                 ax.axvline(sched[key], color="grey", ls="--", lw=0.8)
-                ax.text(sched[key], ax.get_ylim()[1] * 0.95 if ax.get_ylim()[1] > 0 else 0, " " + label,
+                ax.text(sched[key], ax.get_ylim()[1] * y if ax.get_ylim()[1] > 0 else 0, " " + label,
                         fontsize=7, color="grey", va="top")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="upper left")
     axes[0].set_ylabel("drift (m)\nonboard estimate vs truth")
     axes[0].set_title("Drift per vehicle, in its first local frame (global updates re-anchor it)")
     axes[1].set_ylabel("global pose error (m)")
@@ -127,7 +128,8 @@ def plot_team(path: Path, tracks: dict, summary: dict, poses: dict | None) -> Pa
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="best")
     ax.set_title("The team in the world frame (red stars: CAO's surveillance poses)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -211,13 +213,14 @@ def write_report(out: Path, summary: dict | None = None) -> Path:
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>sfly-hil mission</title>
 <style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}
-table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:left}}
+table{{border-collapse:collapse;margin:1em 0;font-size:85%}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:left}}
+.wide{{overflow-x:auto}}
 figure{{margin:1em 0}}img{{max-width:100%}}figcaption{{font-size:90%;color:#555}}</style></head>
 <body><h1>sfly-hil mission: {summary.get('vehicles')} vehicles, seed {summary.get('seed')}</h1>
 <p>Three FireFlies explore on vision alone, the ground station localises them in one map and maps the
 area from their keyframes, CAO places them for surveillance (Scaramuzza et al. 2014, Figs. 16-20).</p>
 <h2>Figures</h2><table>{table}</table>
-<h2>Per vehicle</h2><table>{vt}</table>
+<h2>Per vehicle</h2><div class="wide"><table>{vt}</table></div>
 {notes}{''.join(body)}
 </body></html>
 """

@@ -42,7 +42,12 @@ def write_tum(path: Path, traj: np.ndarray, frame: str = "local NED") -> None:
 
 def read_tum(path: Path) -> np.ndarray:
     """Rows t, p_ned, q_wxyz from a TUM file."""
-    data = np.loadtxt(path, comments="#", ndmin=2)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)          # "input contained no data": handled below
+        data = np.loadtxt(path, comments="#", ndmin=2)
+    if data.size == 0:
+        return np.zeros((0, 8))                    # a header alone: no estimate (e.g. never aligned)
     return np.column_stack([data[:, 0:4], data[:, 7], data[:, 4:7]])
 
 

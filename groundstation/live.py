@@ -29,6 +29,7 @@ the same mission gives the same answers. A vehicle whose link closes drops out o
 """
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -77,7 +78,7 @@ class Inbox:
     closed: bool = False                               # its folder is complete (the final build)
     localisations: list = field(default_factory=list)  # (stamp s, accepted, T_map_body or None, build)
 
-    @property
+    @functools.cached_property
     def stereo(self):
         from groundstation.link import Hello
         if len(self.hello.stereo) != 2:

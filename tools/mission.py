@@ -504,13 +504,19 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
                 p.wait()
         for f in logs.values():
             f.close()
+    results, gsum = read_parts(out, o)
+    return finish(out, o, results, gsum, failures, time.monotonic() - t0)
+
+
+def read_parts(out: Path, o: MissionOptions) -> tuple[list, dict | None]:
+    """What the parts left in a mission folder: each vehicle's vehicle.json (None where missing) and
+    the ground station's ground.json (None where missing)."""
     results = []
     for k in range(o.vehicles):
         f = out / f"mav{k + 1}" / "vehicle.json"
         results.append(json.loads(f.read_text()) if f.is_file() else None)
     g = out / "map" / "ground.json"
-    gsum = json.loads(g.read_text()) if g.is_file() else None
-    return finish(out, o, results, gsum, failures, time.monotonic() - t0)
+    return results, (json.loads(g.read_text()) if g.is_file() else None)
 
 
 def _last_line(path: Path) -> str:
@@ -713,12 +719,7 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str) -> int:
         print(f"mav{k}: {r['sim_time_s']:.0f} s, {'landed' if r['landed'] else 'NOT landed'}: {out / f'mav{k}'}")
         return 0 if r["landed"] else 1
     if part == "summary":
-        results = []
-        for k in range(o.vehicles):
-            f = out / f"mav{k + 1}" / "vehicle.json"
-            results.append(json.loads(f.read_text()) if f.is_file() else None)
-        g = out / "map" / "ground.json"
-        gsum = json.loads(g.read_text()) if g.is_file() else None
+        results, gsum = read_parts(out, o)
         failures = {f"mav{k + 1}": "no vehicle.json (its part did not finish)" for k, r in enumerate(results) if r is None}
         wall = max([r["wall_time_s"] for r in results if r], default=0.0)
         s = finish(out, o, results, gsum, failures, wall)

@@ -51,10 +51,12 @@ class RotorFailureDetector:
         sig = np.vstack([self.B[0] / self.arm_m, self.B[1] / self.arm_m, self.B[3]])
         self._sig = sig
         self._sig_norm2 = np.sum(sig * sig, axis=0)
+        self._sig_cols = [tuple(col) for col in sig.T.tolist()]
+        self._sig_norm2_l = self._sig_norm2.tolist()
         self.reset()
 
     def reset(self) -> None:
-        self.w_exp = np.zeros(self.n)            # expected normalised rotor speeds
+        self.w_exp = [0.0] * self.n              # expected normalised rotor speeds
         self._int = None
         self._p0 = None
         self._rm = [0.0, 0.0, 0.0]               # the moment residual, N m
@@ -62,8 +64,8 @@ class RotorFailureDetector:
         self._held_s = 0.0
         self._candidate = -1
         self.failed: int | None = None
-        self.loss_n = np.zeros(self.n)
-        self.fit = np.zeros(self.n)
+        self.loss_n = [0.0] * self.n
+        self.fit = [0.0] * self.n
         self.peak_ratio = 0.0                    # largest (loss / threshold) seen with a good fit
 
     @property
@@ -72,20 +74,23 @@ class RotorFailureDetector:
 
     def prime(self, commands) -> None:
         """Set the motor model to steady state at these commands (e.g. when it is switched on in flight)."""
-        self.w_exp = np.asarray(commands, dtype=float).copy()
+        self.w_exp = [float(u) for u in commands]
 
     def update(self, omega_frd_rps, accel_frd_mps2, commands, dt_s: float) -> int | None:
         """One LLP tick with the commands that were sent for this tick; returns the 0-based index
-        of a rotor newly found failed, else None."""
+        of a rotor newly found failed, else None.
+
+        Plain floats (NumPy's per-call cost on 3- and 6-vectors was most of this tick), with
+        NumPy's element-wise operations in the same order, so the same bits; the product with B
+        stays NumPy's, whose BLAS kernel rounds with a fused multiply-add."""
         cfg = self.cfg
-        u = np.asarray(commands, dtype=float)
-        self.w_exp += (u - self.w_exp) * (dt_s / self.tau_s)
-        f_exp = self.f_max_n * self.w_exp * np.abs(self.w_exp)
-        wrench = (self.B @ f_exp).tolist()
+        c = dt_s / self.tau_s
+        self.w_exp = w_exp = [w + (float(u) - w) * c for w, u in zip(self.w_exp, commands)]
+        fm = self.f_max_n
+        f_exp = [fm * w * abs(w) for w in w_exp]
+        wrench = (self.B @ np.array(f_exp)).tolist()
         wx, wy, wz = (float(v) for v in omega_frd_rps)
         jx, jy, jz = self.J
-        # the 3-vectors in plain floats (the same operations in the same order as NumPy's
-        # element-wise ones, so the same bits; NumPy's per-call cost was most of this tick)
         p = (jx * wx, jy * wy, jz * wz)
         gyro = ((jz - jy) * wy * wz, (jx - jz) * wz * wx, (jy - jx) * wx * wy)   # w x J w
         if self._int is None:
@@ -101,14 +106,17 @@ class RotorFailureDetector:
         self.r_thrust_n += a * ((thrust_meas - wrench[3]) - self.r_thrust_n)
         if self.failed is not None:
             return None
-        r = np.array([rm[0] / self.arm_m, rm[1] / self.arm_m, self.r_thrust_n])
-        rr = float(r @ r)
-        proj = self._sig.T @ r                                   # b_i . r
-        self.loss_n = -proj / self._sig_norm2                    # thrust each rotor would have lost
-        self.fit = proj * proj / (self._sig_norm2 * rr) if rr > 1e-12 else np.zeros(self.n)
-        i = int(np.argmax(np.abs(self.loss_n) * (self.fit >= cfg.fit_min)))
+        r0, r1, r2 = rm[0] / self.arm_m, rm[1] / self.arm_m, self.r_thrust_n
+        rr = r0 * r0 + r1 * r1 + r2 * r2
+        proj = [s0 * r0 + s1 * r1 + s2 * r2 for s0, s1, s2 in self._sig_cols]     # b_i . r
+        n2 = self._sig_norm2_l
+        self.loss_n = loss = [-pj / nj for pj, nj in zip(proj, n2)]                # thrust each rotor would have lost
+        self.fit = fit = [pj * pj / (nj * rr) for pj, nj in zip(proj, n2)] if rr > 1e-12 else [0.0] * self.n
+        fit_min = cfg.fit_min
+        score = [abs(l) * (f >= fit_min) for l, f in zip(loss, fit)]
+        i = score.index(max(score))                              # numpy.argmax: the first largest
         threshold = max(cfg.min_loss_n, cfg.loss_fraction * abs(f_exp[i]))
-        ratio = abs(self.loss_n[i]) / threshold if self.fit[i] >= cfg.fit_min else 0.0
+        ratio = abs(loss[i]) / threshold if fit[i] >= fit_min else 0.0
         self.peak_ratio = max(self.peak_ratio, ratio)
         if ratio >= 1.0:
             self._held_s = self._held_s + dt_s if i == self._candidate else dt_s

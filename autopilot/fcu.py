@@ -351,7 +351,7 @@ class Fcu:
             rate_sp = self.att_ctl.attitude_to_rate(est.q, self._q_sp)
         mx, my, mz = self.att_ctl.rate_to_torque(rate_sp, est.omega_frd_rps, dt)
         alloc = self.mixer.allocate(mx, my, mz, self._thrust_n)
-        self.motor_cmd = alloc.command.tolist()
+        self.motor_cmd = list(alloc.commands)
 
     def _hlp_step(self, dt: float) -> None:
         nav = self.nav_inputs()

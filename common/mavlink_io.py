@@ -45,6 +45,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import development as mavlink
 
+from common import mavcodec
 from common.errors import SflyError
 from common.links import Link
 from common.signing import (BAD_SIGNATURE, DELIVER, VERIFIED, SigningConfig, SigningCounters, SigningState,
@@ -185,7 +186,15 @@ class MavEndpoint:
     def send(self, msg: mavlink.MAVLink_message) -> None:
         """Pack msg (sequence number, sysid, compid, CRC) and write it to the link."""
         with self._tx_lock:
-            self.mav.send(msg)
+            mav = self.mav
+            packet = mavcodec.pack(mav, msg)          # pymavlink's bytes, faster; None: pymavlink packs
+            if packet is None:
+                mav.send(msg)
+                return
+            self._write_packet(packet)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(packet)
 
     def _write_packet(self, packet: bytes) -> None:
         self.link.write(packet)
@@ -229,6 +238,7 @@ class MavEndpoint:
         bad = 0
         out = []
         decode = self._decoder.decode
+        fast_decode = mavcodec.decode
         signing = self._signing
         search = _MAGIC.search
         self._rx_pending = False
@@ -260,7 +270,9 @@ class MavEndpoint:
                 break                                      # wait for the rest
             frame = buf[start:start + size]
             try:
-                msg = decode(frame)
+                msg = fast_decode(frame)                   # None: not the plain case, pymavlink decodes
+                if msg is None:
+                    msg = decode(frame)
             except Exception as exc:                       # MAVError, struct.error, ...
                 msg, why = None, exc
             else:

@@ -1,0 +1,195 @@
+"""Faster MAVLink 2 packing and decoding, byte for byte and field for field pymavlink's.
+
+pymavlink's generic ``MAVLink_message._pack`` and ``MAVLink.decode`` work out each message's
+layout (field order, arrays, strings) on every call and build helper objects on the way; at the
+1 kHz HIL rate that was about 25 us of every tick. Here the layout of each message type is
+worked out once (`_layout`), from the same class attributes pymavlink's own code reads, and a
+frame is packed or decoded with one precompiled struct and fastcrc's CRC, as pymavlink does.
+
+Only the plain case is taken: an unsigned MAVLink 2 frame, without a send callback. Anything
+else (signing, MAVLink 1, a malformed frame, a bad CRC, a field that does not pack) returns
+None and the caller uses pymavlink itself, so errors and counters stay pymavlink's.
+`tests/test_mavcodec.py` checks every message type of the dialect against pymavlink.
+"""
+from __future__ import annotations
+
+import inspect
+import struct
+
+from pymavlink.dialects.v20 import development as mavlink
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_crc16 = mavlink.mcrf4xx
+_Header = mavlink.MAVLink_header
+
+
+class _Layout:
+    """One message type's wire layout: the struct, the fields in wire order (for packing) and
+    in declaration order with their positions in the unpacked tuple (for decoding)."""
+
+    __slots__ = ("cls", "msgid", "crc_extra", "unpacker", "size", "wire", "fields", "plain", "base")
+
+    def __init__(self, cls) -> None:
+        self.cls = cls
+        self.msgid = cls.id
+        self.crc_extra = cls.crc_extra
+        self.unpacker = cls.unpacker
+        self.size = cls.unpacker.size
+        if not _standard_init(cls):
+            raise ValueError("a constructor that does more than store its fields")
+        lengths, arrays = cls.lengths, cls.array_lengths
+        zero = cls.unpacker.unpack(bytes(self.size))
+        # packing: (name, n) in wire order; n = 0 for one item (a number or a char array's bytes)
+        self.wire = []
+        starts = []
+        k = 0
+        for name, n, a in zip(cls.ordered_fieldnames, lengths, arrays):
+            starts.append(k)
+            if n == 1 and a == 1:
+                raise ValueError("a one-element array")          # pymavlink's own handling is ambiguous
+            self.wire.append((name, n if n > 1 else 0))
+            k += n
+        # decoding: (name, start, n, is_bytes) in declaration order, as MAVLink.decode assembles them
+        self.fields = []
+        for i, order in enumerate(cls.orders):
+            start, n = starts[order], lengths[order]
+            is_bytes = isinstance(zero[start], bytes)
+            self.fields.append((cls.fieldnames[i], start, 1 if is_bytes else n, is_bytes))
+        self.plain = all(n == 1 and not b for _, _, n, b in self.fields)
+        self.base = {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
+                     "_instances": None, "_instance_field": cls.instance_field,
+                     "_instance_offset": cls.instance_offset}
+
+
+def _standard_init(cls) -> bool:
+    """Whether cls.__init__ only stores its arguments as fields, as the generator writes most
+    of them (some turn a char array into text and keep the raw bytes beside it)."""
+    try:
+        lines = inspect.getsource(cls.__init__).splitlines()
+    except (OSError, TypeError):
+        return False
+    allowed = {"MAVLink_message.__init__(self, %s.id, %s.msgname)" % (cls.__name__, cls.__name__)}
+    allowed |= {"self.%s = %s.%s" % (a, cls.__name__, a[1:]) for a in ("_fieldnames", "_instance_field",
+                                                                       "_instance_offset")}
+    allowed |= {"self.%s = %s" % (f, f) for f in cls.fieldnames}
+    body = [ln.strip() for ln in lines[1:] if ln.strip()]
+    if not lines or not lines[0].strip().startswith("def __init__("):
+        return False
+    return all(ln in allowed for ln in body)
+
+
+_by_class: dict[type, _Layout | None] = {}
+_by_id: dict[int, _Layout | None] = {}
+
+
+def _layout(cls) -> _Layout | None:
+    try:
+        return _by_class[cls]
+    except KeyError:
+        pass
+    try:
+        lay = _Layout(cls)
+    except Exception:
+        lay = None
+    _by_class[cls] = lay
+    if lay is not None:
+        _by_id[lay.msgid] = lay
+    return lay
+
+
+def _layout_for_id(msgid: int) -> _Layout | None:
+    try:
+        return _by_id[msgid]
+    except KeyError:
+        cls = mavlink.mavlink_map.get(msgid)
+        lay = _layout(cls) if cls is not None else None
+        _by_id[msgid] = lay
+        return lay
+
+
+def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
+    """The frame ``mav.send(msg)`` would write (with mav's sequence number and ids), with the
+    same side effects on msg (_payload, _header, _msgbuf, _crc); None when pymavlink must do it.
+    The caller advances mav.seq and the counters as MAVLink.send does."""
+    if mav.signing.sign_outgoing or mav.send_callback is not None:
+        return None
+    lay = _layout(type(msg))
+    if lay is None:
+        return None
+    d = msg.__dict__
+    values = []
+    try:
+        for name, n in lay.wire:
+            v = d[name]
+            if n:
+                part = v[:n]
+                if len(part) != n:
+                    return None
+                values.extend(part)
+            else:
+                values.append(v)
+        payload = lay.unpacker.pack(*values)
+    except Exception:
+        return None
+    payload = payload.rstrip(b"\x00") or payload[:1]        # MAVLink 2 trims trailing zeros, keeps one byte
+    msgid = lay.msgid
+    header = _HEADER.pack(_MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                          msgid & 0xFFFF, msgid >> 16)
+    body = header + payload
+    crc = _crc16(bytes((lay.crc_extra,)), _crc16(body[1:], 0xFFFF))
+    frame = body + _CRC.pack(crc)
+    d["_payload"] = payload
+    d["_header"] = _Header(msgid, 0, 0, len(payload), mav.seq, mav.srcSystem, mav.srcComponent)
+    d["_msgbuf"] = bytearray(frame)
+    d["_crc"] = crc
+    return frame
+
+
+def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
+    """The message ``MAVLink.decode(frame)`` returns for a whole unsigned MAVLink 2 frame whose
+    CRC checks; None for anything else (pymavlink then decodes it, or says why not)."""
+    if len(frame) < 12 or frame[0] != _MAGIC_V2 or frame[2] or frame[3]:
+        return None
+    mlen = frame[1]
+    if mlen != len(frame) - 12:
+        return None
+    msgid = frame[7] | frame[8] << 8 | frame[9] << 16
+    lay = _by_id.get(msgid) if msgid in _by_id else _layout_for_id(msgid)
+    if lay is None:
+        return None
+    crc = frame[-2] | frame[-1] << 8
+    if _crc16(bytes((lay.crc_extra,)), _crc16(bytes(frame[1:-2]), 0xFFFF)) != crc:
+        return None
+    payload = frame[10:-2]
+    size = lay.size
+    if mlen < size:
+        payload = payload + bytes(size - mlen)
+    elif mlen > size:
+        payload = payload[:size]
+    try:
+        t = lay.unpacker.unpack(payload)
+    except struct.error:
+        return None
+    cls = lay.cls
+    m = cls.__new__(cls)
+    d = m.__dict__
+    d.update(lay.base)
+    if lay.plain:
+        for name, start, _, _ in lay.fields:
+            d[name] = t[start]
+    else:
+        for name, start, n, is_bytes in lay.fields:
+            if is_bytes:
+                d[name] = t[start].rstrip(b"\x00")
+            elif n == 1:
+                d[name] = t[start]
+            else:
+                d[name] = list(t[start:start + n])
+    d["_msgbuf"] = frame
+    d["_payload"] = frame[6:-2]             # sic: pymavlink's decode slices from 6 for MAVLink 2 too
+    d["_crc"] = crc
+    d["_header"] = _Header(msgid, 0, 0, mlen, frame[4], frame[5], frame[6])
+    return m

@@ -54,9 +54,9 @@ class LiveConfig:
     build_latency_s: float = 5.0      # a build is used for keyframes stamped this long after its T
     explore_end_s: float = math.inf   # the final build (dense, CAO) over everything before this
     plan_due_s: float = math.inf      # the first vehicle flies its CAO path from then
-    hold_s: float = 15.0              # every vehicle at its pose this long before the landing
-    plan_speed_mps: float = 1.0
-    plan_margin_s: float = 6.0        # added to each path's flight time before the next vehicle goes
+    hold_s: float = 10.0              # every vehicle at its pose this long before the landing
+    plan_speed_mps: float = 2.0       # as the exploration's (2.5 m/s), a little slower: the poses are the goal
+    plan_margin_s: float = 4.0        # added to each path's flight time before the next vehicle goes
     vehicles: int = 3                 # CAO places this many (those that are still flying, at most)
     seed: int = 1
 

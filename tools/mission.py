@@ -65,7 +65,8 @@ class MissionOptions:
     gcs_url: str | None = "udpout:127.0.0.1:14550"
     ground_listen: str = "tcpin:127.0.0.1:0"
     map_time_s: float = 30.0          # simulation time between the exploration's end and the first plan
-    hold_s: float = 15.0
+    hold_s: float = 10.0              # at the CAO poses, every vehicle there, before the landing
+    plan_speed_mps: float = 2.0       # along the paths to the CAO poses
     build_every_s: float = 30.0
     plan_wait_s: float = 900.0        # wall time a vehicle waits for its plan at the due time
     ground: bool = True               # False: no ground station (the baseline: VO + EKF alone, hold, land)
@@ -353,7 +354,7 @@ def start_ground(out: Path, o: MissionOptions):
     sched = schedule(o)
     cfg = LiveConfig(first_build_s=sched.first_build_s, build_every_s=o.build_every_s,
                      explore_end_s=sched.explore_end_s, plan_due_s=sched.plan_due_s, hold_s=o.hold_s,
-                     vehicles=o.vehicles, seed=o.seed)
+                     plan_speed_mps=o.plan_speed_mps, vehicles=o.vehicles, seed=o.seed)
     return LiveStation(out, o.ground_listen, [f"mav{k + 1}" for k in range(o.vehicles)], cfg, solve=solve,
                        on_final=_map_files)
 

@@ -137,6 +137,9 @@ class PositionControl(Protocol):
         """The command that was sent to the FCU after this step (whoever computed it)."""
 
 
+CLOCKS = ("none", "cpu", "wall")      # what Fallback checks its budget against
+
+
 class Fallback:
     """The primary controller while it solves within its budget; the fallback when it fails,
     returns nothing usable or overruns. Both run every step, so the fallback's integrators are
@@ -144,16 +147,20 @@ class Fallback:
     fallback and `fallback_steps` the steps it flew. The primary is back after `recover_steps`
     good solves in a row.
 
-    The budget is checked against the step's CPU time by default (`clock="cpu"`, the thread's):
-    in lockstep the simulation waits for the step, and only the work it took should decide, not
-    how often other processes on a busy machine preempted it (wall time would make the flight
-    depend on the load: a lockstep run must not read the wall clock for a decision). On a
-    vehicle paced by real time `clock="wall"` is the honest measure."""
+    `clock` says what the budget is checked against:
+    - "none": no clock. The primary's own limits bound its work (the NMPC's one SQP iteration and
+      its QP's iteration cap: a QP not converged by then is a failed solve), and only its result
+      decides. For lockstep runs: a clock of this machine, even the thread's CPU time (which
+      grows when other processes share the caches), would make the same seed fly differently on
+      a busy machine and an idle one. Steps over the budget in CPU time are still counted
+      (`overruns`).
+    - "cpu": the step's CPU time (the thread's), over budget_s falls back.
+    - "wall": the step's wall time: the honest measure on a vehicle paced by real time."""
 
     def __init__(self, primary: PositionControl, fallback: PositionControl, budget_s: float,
                  recover_steps: int = 5, name: str = "MPC", fallback_name: str = "PID", clock: str = "cpu"):
-        if clock not in ("cpu", "wall"):
-            raise ValueError(f"Fallback clock {clock!r}: 'cpu' or 'wall'")
+        if clock not in CLOCKS:
+            raise ValueError(f"Fallback clock {clock!r}: one of {', '.join(CLOCKS)}")
         self.primary, self.fallback = primary, fallback
         self.budget_s = budget_s
         self.clock = clock
@@ -168,6 +175,7 @@ class Fallback:
         self.events: list[tuple[float, str]] = []       # (t_s, text) of every switch
         self._good = 0
         self._overruns = 0
+        self.overruns = 0                          # primary steps over budget_s in CPU time, whatever the clock
 
     @property
     def limits(self) -> ControlLimits:
@@ -197,8 +205,9 @@ class Fallback:
         self.solve_times_s.append(solve_s)
         self.cpu_times_s.append(cpu_s)
         backup = self.fallback.update(state, reference)
+        self.overruns += cpu_s > self.budget_s
         spent = cpu_s if self.clock == "cpu" else solve_s
-        good = main.ok and main.command is not None and spent <= self.budget_s
+        good = main.ok and main.command is not None and (self.clock == "none" or spent <= self.budget_s)
         reason = main.reason if not main.ok or main.command is None else \
             f"solve took {1e3 * spent:.2f} ms ({self.clock}), budget {1e3 * self.budget_s:.2f} ms"
         if self.active == self.name:

@@ -150,6 +150,12 @@ def test_fallback_switches_are_counted_and_logged(caplog):
     # a budget of zero: every step is an overrun
     fb = Fallback(_Scripted(lambda t: False), pid, budget_s=0.0, recover_steps=1)
     assert fb.update(_state(1.0), _Hold([0, 0, -2])).source == "PID" and "budget" in fb.events[0][1]
+    # lockstep: no clock decides; the same zero budget only counts the overruns, failures still fall back
+    fb = Fallback(_Scripted(lambda t: 2.0 <= t < 2.1), pid, budget_s=0.0, recover_steps=1, clock="none")
+    sources = [fb.update(_state(0.02 * k), _Hold([0, 0, -2])).source for k in range(150)]
+    assert sources.count("PID") == 5 and fb.switches == 1 and fb.overruns == 150
+    with pytest.raises(ValueError, match="clock"):
+        Fallback(pid, pid, budget_s=1.0, clock="monotonic")
 
 
 def test_overruns_warn_once_and_are_counted(caplog):

@@ -314,7 +314,7 @@ def cmd_fly(args) -> int:
     sc = _load_scenario(args) if args.scenario else None
     opts = FlyOptions(nav=args.nav, controller=args.controller, trajectory=args.trajectory,
                       seed=args.seed if args.seed is not None else 1, duration_s=args.duration,
-                      budget_ms=args.budget_ms, scenario=sc, ground_url=args.ground)
+                      budget_ms=args.budget_ms, budget_clock=args.budget_clock, scenario=sc, ground_url=args.ground)
     out = Path(args.out)
     r = fly(out, opts)
     print(vision_summary_line(r) if args.nav == "vision" else summary_line(r))
@@ -406,7 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--duration", type=float, help="simulated seconds (default: take-off, the trajectory, landing)")
     f.add_argument("--ground", help="with --nav vision: the ground station's link (tcp:HOST:PORT, sfly groundstation): "
                    "keyframes out at 1 Hz, global poses back into the filter")
-    f.add_argument("--budget-ms", type=float, default=10.0, help="MPC step budget before the PID flies it (default 10)")
+    f.add_argument("--budget-ms", type=float, default=10.0,
+                   help="MPC step budget before the PID flies it, on --budget-clock (default 10)")
+    f.add_argument("--budget-clock", choices=("none", "cpu", "wall"), default="none",
+                   help="what the budget is checked against: none (default: the NMPC's iteration limits bound "
+                        "its step, so a lockstep run is the same on a busy machine and an idle one; overruns "
+                        "in CPU time are counted), cpu (the step's CPU time) or wall (a vehicle paced by real "
+                        "time)")
     f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
     f.set_defaults(func=cmd_fly)
 

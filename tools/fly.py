@@ -45,6 +45,7 @@ class FlyOptions:
     seed: int = 1
     duration_s: float | None = None          # None: the whole reference, the hold and the landing
     budget_ms: float = 10.0                  # MPC solve budget before the PID takes the step (half the period)
+    budget_clock: str = "none"               # none (lockstep: the NMPC's iteration limits), cpu or wall
     mpc: object | None = None                # companion.mpc.MpcConfig; None = defaults
     limits: object | None = None             # companion.control.ControlLimits; None = the airframe's
     rotor_failure_declared: bool = False     # tell the controller at take-over that a rotor is gone
@@ -62,6 +63,9 @@ def check_options(o: FlyOptions) -> None:
         raise SflyError(f"--nav {o.nav}: unknown (known: {', '.join(NAVS)})")
     if o.controller not in CONTROLLERS:
         raise SflyError(f"--controller {o.controller}: unknown (known: {', '.join(CONTROLLERS)})")
+    from companion.control import CLOCKS
+    if o.budget_clock not in CLOCKS:
+        raise SflyError(f"--budget-clock {o.budget_clock}: unknown (known: {', '.join(CLOCKS)})")
     if o.duration_s is not None and not o.duration_s > 0:
         raise SflyError(f"--duration {o.duration_s}: must be positive")
     if o.ground_url is not None:
@@ -82,7 +86,8 @@ def build_controller(o: FlyOptions, airframe):
     pid = PositionPid(airframe.mass_kg, drag, limits, rate_hz=cfg.rate_hz)
     if o.controller == "pid":
         return pid, cfg.rate_hz
-    return Fallback(Nmpc(airframe.mass_kg, drag, limits, cfg), pid, budget_s=o.budget_ms * 1e-3), cfg.rate_hz
+    return Fallback(Nmpc(airframe.mass_kg, drag, limits, cfg), pid, budget_s=o.budget_ms * 1e-3,
+                    clock=o.budget_clock), cfg.rate_hz
 
 
 def build_plan(spec: str, home):
@@ -360,6 +365,7 @@ def tracking_results(node, controller, truth: np.ndarray) -> dict:
                     "solve_max_ms": float(s.max()), "solve_cpu_median_ms": float(np.median(c)),
                     "solve_cpu_p99_ms": float(np.percentile(c, 99)), "solves": int(len(s))}
         out |= {"fallback_switches": controller.switches, "fallback_steps": controller.fallback_steps,
+                "budget_clock": controller.clock, "budget_overruns_cpu": controller.overruns,
                 "fallback_events": [(round(t, 3), text) for t, text in controller.events[:20]]}
     else:
         out |= {"fallback_switches": 0, "fallback_steps": 0}

@@ -227,3 +227,37 @@ def test_three_vehicles_with_a_fault_each(tmp_path):
     assert pv["mav3"]["landed"] and "companion stopped" in [e for _, e in pv["mav3"]["events"]]
     assert "mav3" not in json.loads((tmp_path / "run" / "cao" / "poses.json").read_text())["vehicle_names"]
     assert pv["mav2"]["landed"] is not None
+
+
+def _same_files(a: Path, b: Path, names) -> list[str]:
+    return [n for n in names if (a / n).read_bytes() != (b / n).read_bytes()]
+
+
+@pytest.mark.slow
+def test_the_same_seed_flies_the_same_mission_on_a_busy_machine(mission, tmp_path):
+    """The module's mission again, on loopback, with two processes spinning on the cores beside
+    it: the truth, the estimates, the map's keyframes and the CAO result are the same to the byte
+    (the mission decides in simulation time only; the test's own mission ran in namespaces, with a
+    GCS listening: neither touches a decision)."""
+    import sys
+    from conftest import free_port
+    first, s1, _ = mission
+    o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{free_port()}", map_time_s=10.0,
+                       hold_s=4.0, build_every_s=20.0)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        s2 = run_mission(tmp_path / "run", o)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    second = tmp_path / "run"
+    assert s2["wall_time_s"] > 0 and s2["failures"] == {}
+    files = ["mav1/groundtruth.tum", "mav1/estimate.tum", "mav1/estimate_local.tum", "map/keyframes/mav1.tum"]
+    assert _same_files(first, second, files) == []
+    c1, c2 = (json.loads((d / "cao" / "poses.json").read_text()) for d in (first, second))
+    c1.pop("seconds"), c2.pop("seconds")                            # the solver's wall time
+    assert c1 == c2
+    g1, g2 = (json.loads((d / "map" / "ground.json").read_text()) for d in (first, second))
+    assert g1["localisations_rows"] == g2["localisations_rows"]
+    assert s1["per_vehicle"]["mav1"]["cao_pose_error_m"] == s2["per_vehicle"]["mav1"]["cao_pose_error_m"]

@@ -114,26 +114,16 @@ class PinholeRadtan:
     def from_spec(cls, spec: CameraSpec) -> PinholeRadtan:
         return cls(spec.width_px, spec.height_px, spec.fx, spec.fy, spec.cx, spec.cy, spec.dist)
 
-    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
-        """Ideal normalised coordinates (N, 2) -> distorted normalised coordinates."""
-        k1, k2, p1, p2 = self.dist
-        x, y = xy[:, 0], xy[:, 1]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + k2 * r2)
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return np.stack([xd, yd], axis=1)
-
     def project(self, points_cam) -> np.ndarray:
-        """Points in the camera frame (N, 3) -> pixels (N, 2); NaN for points not in front."""
+        """Points in the camera frame (N, 3) -> pixels (N, 2) by cv2.projectPoints; NaN for points
+        not in front."""
+        import cv2
         p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        z = p[:, 2]
-        front = z > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = p[:, :2] / z[:, None]
-        d = self.distort_normalized(xy)
-        uv = np.stack([self.fx * d[:, 0] + self.cx, self.fy * d[:, 1] + self.cy], axis=1)
-        uv[~front] = np.nan
+        uv = np.full((len(p), 2), np.nan)
+        front = p[:, 2] > 0
+        if front.any():
+            zero = np.zeros(3)
+            uv[front] = cv2.projectPoints(p[front], zero, zero, self.K, self.dist)[0].reshape(-1, 2)
         return uv
 
     def undistort_pixels(self, pixels) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Quaternion and rotation helpers: Hamilton w,x,y,z; q maps body FRD to world NED.
 
-Plain-float versions (`*_f`) exist for the 1 kHz loops, where NumPy's per-call
+The one module for rotations (the filter's qmul/qexp/qlog, the VO's left Jacobian): checked
+against GTSAM's Rot3 in tests/test_math.py. Plain-float versions (`*_f`) exist for the 1 kHz loops, where NumPy's per-call
 overhead on 3- and 4-vectors costs more than the arithmetic.
 """
 from __future__ import annotations
@@ -23,6 +24,48 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+qmul, qconj = quat_multiply, quat_conjugate        # the filter's short names
+
+
+def skew(v) -> np.ndarray:
+    """[v]x: skew(a) @ b = a x b."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def qexp(v) -> np.ndarray:
+    """Exp of a rotation vector (rad) as a unit quaternion (GTSAM's Rot3.Expmap)."""
+    x, y, z = v
+    a = math.sqrt(x * x + y * y + z * z)
+    if a < 1e-8:
+        q = np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z])
+        return q / math.sqrt(q @ q)
+    s = math.sin(0.5 * a) / a
+    return np.array([math.cos(0.5 * a), x * s, y * s, z * s])
+
+
+def qlog(q) -> np.ndarray:
+    """Rotation vector of a unit quaternion, the shorter way round (GTSAM's Rot3.Logmap)."""
+    w, x, y, z = q
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])
+    k = 2.0 * math.atan2(n, w) / n
+    return np.array([k * x, k * y, k * z])
+
+
+def so3_left_jacobian(r) -> np.ndarray:
+    """J_l of SO(3): Exp(r + dr) = Exp(J_l(r) dr) Exp(r) to first order (GTSAM's
+    Rot3.ExpmapDerivative(-r), its right Jacobian at -r)."""
+    r = np.asarray(r, dtype=float)
+    a = float(np.linalg.norm(r))
+    K = skew(r)
+    if a < 1e-6:
+        return np.eye(3) + 0.5 * K
+    return np.eye(3) + (1 - math.cos(a)) / a ** 2 * K + (a - math.sin(a)) / a ** 3 * K @ K
 
 
 def quat_to_dcm(q: np.ndarray) -> np.ndarray:

@@ -102,7 +102,6 @@ import enum
 import logging
 import math
 from dataclasses import dataclass, field
-from statistics import NormalDist
 
 import numpy as np
 from numba import njit
@@ -110,7 +109,8 @@ from numba import njit
 from airframes.firefly import CAM0
 from airframes.spec import ImuNoise
 from common.errors import SflyError
-from common.rotations import dcm_to_quat, euler_to_quat, rot_z, yaw_of
+from common.rotations import (dcm_to_quat, euler_to_quat, qconj, qexp, qlog, qmul, quat_to_dcm as dcm,  # noqa: F401
+                              rot_z, skew, yaw_of)
 
 log = logging.getLogger(__name__)
 
@@ -157,54 +157,7 @@ class EkfError(SflyError):
 
 
 # --------------------------------------------------------------------------- rotations
-def skew(v) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def qmul(a, b) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw])
-
-
-def qconj(q) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def qexp(v) -> np.ndarray:
-    """Exp of a rotation vector (rad) as a unit quaternion."""
-    x, y, z = v
-    a = math.sqrt(x * x + y * y + z * z)
-    if a < 1e-8:
-        q = np.array([1.0, 0.5 * x, 0.5 * y, 0.5 * z])
-        return q / math.sqrt(q @ q)
-    s = math.sin(0.5 * a) / a
-    return np.array([math.cos(0.5 * a), x * s, y * s, z * s])
-
-
-def qlog(q) -> np.ndarray:
-    """Rotation vector of a unit quaternion (the shorter way round)."""
-    w, x, y, z = q
-    if w < 0:
-        w, x, y, z = -w, -x, -y, -z
-    n = math.sqrt(x * x + y * y + z * z)
-    if n < 1e-12:
-        return np.array([2.0 * x, 2.0 * y, 2.0 * z])
-    k = 2.0 * math.atan2(n, w) / n
-    return np.array([k * x, k * y, k * z])
-
-
-def dcm(q) -> np.ndarray:
-    """C(q): v_a = C(q_a_b) v_b."""
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+# skew, qmul, qconj, qexp, qlog, dcm: common/rotations.py (one module for the whole project)
 
 
 def swing_twist_z(q) -> tuple[np.ndarray, np.ndarray]:
@@ -222,10 +175,10 @@ def pose_from_camera_extrinsic(R_c_v, t_c_v) -> tuple[np.ndarray, np.ndarray]:
 
 
 def chi2_quantile(p: float, dof: int) -> float:
-    """Chi-square quantile by Wilson-Hilferty (within ~2 % for dof >= 3; enough for a gate)."""
-    z = NormalDist().inv_cdf(p)
-    k = float(dof)
-    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+    """The chi-square quantile (scipy.stats.chi2.ppf(p, dof), as scipy.special's inverse survival
+    function: the same value without importing scipy.stats)."""
+    from scipy.special import chdtri
+    return float(chdtri(dof, 1.0 - p))
 
 
 # --------------------------------------------------------------------------- configuration

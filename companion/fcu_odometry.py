@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import development as mavlink
 
 from common.clock import Every
 from common.mavlink_io import MavEndpoint
-from companion.ekf import E_P, E_TH, E_V, VisualInertialEkf, dcm
+from common.rotations import quat_to_dcm as dcm
+from companion.ekf import E_P, E_TH, E_V, VisualInertialEkf
 
 NAN21 = [math.nan] * 21
 

@@ -224,7 +224,8 @@ class GroundNav:
 
     def _filter_pose(self, t_ns: int) -> np.ndarray | None:
         """The filter's body pose T_local_body at t_ns (its delay buffer)."""
-        from companion.ekf import X_P, X_Q, dcm
+        from common.rotations import quat_to_dcm as dcm
+        from companion.ekf import X_P, X_Q
         ekf = self.node.ekf
         x = ekf.state_at(t_ns) if ekf is not None and ekf.initialised else None
         if x is None:

@@ -57,9 +57,9 @@ from common.clock import Every
 from common.errors import SflyError
 from common.frames import FrameChange, FrameHistory
 from common.mavlink_io import MavEndpoint
-from common.rotations import dcm_to_quat, rot_z, yaw_of
+from common.rotations import dcm_to_quat, quat_to_dcm as dcm, rot_z, skew, so3_left_jacobian, yaw_of
 from companion.camera import CameraFrame, FrameSource
-from companion.ekf import EkfConfig, UpdateStatus, VisualInertialEkf, dcm, skew
+from companion.ekf import EkfConfig, UpdateStatus, VisualInertialEkf
 from companion.fcu_odometry import OdometrySender
 from companion.vo import PinholeCamera, VisualOdometry, VoConfig, VoResult, VoState
 
@@ -151,7 +151,7 @@ def vo_measurement(result: VoResult, metres_per_unit: float):
     if result.cov is None:
         return p, q, None
     r = _rotvec(R_cw)
-    Jl = _left_jacobian(r)
+    Jl = so3_left_jacobian(r)
     J = np.zeros((6, 6))
     J[0:3, 0:3] = -R_wc @ skew(t) @ Jl
     J[0:3, 3:6] = -R_wc
@@ -166,15 +166,6 @@ def vo_measurement(result: VoResult, metres_per_unit: float):
 def _rotvec(R: np.ndarray) -> np.ndarray:
     import cv2
     return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].reshape(3)
-
-
-def _left_jacobian(r: np.ndarray) -> np.ndarray:
-    """J_l of SO(3): Exp(r + dr) = Exp(J_l(r) dr) Exp(r) to first order."""
-    a = float(np.linalg.norm(r))
-    K = skew(r)
-    if a < 1e-6:
-        return np.eye(3) + 0.5 * K
-    return np.eye(3) + (1 - math.cos(a)) / a ** 2 * K + (a - math.sin(a)) / a ** 3 * K @ K
 
 
 @dataclass

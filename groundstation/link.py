@@ -442,10 +442,10 @@ class GroundLinkClient:
     reconnects every `retry_s` after the link drops), says HELLO, sends the keyframes and images
     queued with `send_keyframe` / `send_image` (a bounded queue, the oldest dropped), tells its
     simulation time (`set_time`) every CLOCK_STEP_S of it, and queues the POSE answers for
-    `poses()` and the PLANs for `plans()`. Never blocks the caller; never raises after
-    construction (a bad URL raises)."""
+    `poses()` (the newest `answers` kept) and the PLANs for `plans()`. Never blocks the caller;
+    never raises after construction (a bad URL raises)."""
 
-    def __init__(self, url: str, hello: Hello, *, queue: int = 4, retry_s: float = 0.5):
+    def __init__(self, url: str, hello: Hello, *, queue: int = 4, retry_s: float = 0.5, answers: int = 64):
         self.host, self.port = parse_url(url, listen=False)
         self.url = url
         self.hello = hello
@@ -453,7 +453,7 @@ class GroundLinkClient:
         self.clock_ns = 0
         self._told_ns = -1                     # the clock last sent in a HEARTBEAT
         self._out = DropQueue(queue)
-        self._in = DropQueue(64)
+        self._in = DropQueue(answers)
         self._plans = DropQueue(16)
         self.stats = ClientStats()
         self._stop = threading.Event()

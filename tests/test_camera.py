@@ -111,14 +111,21 @@ def cam() -> PinholeRadtan:
 
 # --------------------------------------------------------------------------- camera model
 
-def test_projection_matches_opencv(cam):
+def test_projection_is_opencvs_with_points_behind_as_nan(cam):
+    """project() is cv2.projectPoints (the model the renderer's ray table inverts, below), with
+    the points behind the camera NaN and the others in their places."""
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(-1.2, 1.2, 2000), rng.uniform(-0.7, 0.7, 2000), np.ones(2000)])
     pts *= rng.uniform(0.5, 30.0, (2000, 1))
+    pts[::7, 2] *= -1.0
     ours = cam.project(pts)
-    cv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, cam.dist)
-    assert np.abs(ours - cv.reshape(-1, 2)).max() < 0.01          # in fact ~1e-12 px
-    assert np.all(np.isnan(cam.project(np.array([[0.1, 0.2, -1.0]]))))   # behind the camera
+    assert np.all(np.isnan(ours[::7])) and not np.isnan(np.delete(ours, np.s_[::7], axis=0)).any()
+    assert np.allclose(cam.project(np.array([[0.0, 0.0, 3.0]])), [[cam.cx, cam.cy]])
+    # the distortion is the camera's: with it off, the pinhole
+    plain = PinholeRadtan(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    x = np.array([[0.3, -0.2, 2.0]])
+    assert np.allclose(plain.project(x), [[cam.fx * 0.15 + cam.cx, cam.fy * -0.1 + cam.cy]])
+    assert np.abs(cam.project(x) - plain.project(x)).max() > 0.5
 
 
 def test_ray_table_round_trip(cam):

@@ -10,9 +10,10 @@ import pytest
 from scipy.stats import chi2
 
 from airframes.firefly import CAM0
+from common.rotations import qconj, qexp, qlog, qmul, quat_to_dcm as dcm
 from companion.ekf import (E_L, E_PIC, E_TH, E_THIC, E_V, N_E, N_X, EkfConfig, EkfError, UpdateStatus,
-                           VisualInertialEkf, _propagate, _propagate_numpy, chi2_quantile, dcm,
-                           pose_from_camera_extrinsic, qconj, qexp, qlog, qmul, swing_twist_z)
+                           VisualInertialEkf, _propagate, _propagate_numpy, chi2_quantile,
+                           pose_from_camera_extrinsic, swing_twist_z)
 from tools.ekf_data import effective_gyro_bias, fly, imu_samples, run_ekf, vo_poses, vo_truth
 from common.rotations import rot_z
 
@@ -95,7 +96,7 @@ def test_rotation_helpers_round_trip():
         p, qc = pose_from_camera_extrinsic(R_cv, t)
         assert np.allclose(R_cv @ p + t, 0.0, atol=1e-12) and np.allclose(dcm(qc), R_cv.T, atol=1e-12)
     for dof, p in ((6, 0.9999), (6, 0.999), (180, 0.999)):
-        assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=0.03)
+        assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-12)
 
 
 def test_config_and_switch_errors():

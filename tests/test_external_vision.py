@@ -16,7 +16,7 @@ from autopilot.vision_input import ExternalVision
 from common.config import PlanStep, Scenario
 from common.links import memory_pair
 from common.mavlink_io import MavEndpoint
-from companion.ekf import qexp, qmul
+from common.rotations import qexp, qmul
 from companion.fcu_odometry import odometry_message
 from tools.sim import Simulation
 
@@ -64,7 +64,7 @@ class VisionNode:
 
 
 def _dcm(q):
-    from companion.ekf import dcm
+    from common.rotations import quat_to_dcm as dcm
     return dcm(q)
 
 

@@ -102,3 +102,17 @@ def test_battery_hover_endurance_matches_paper_figure():
         t += 1.0
     assert t / 60.0 == pytest.approx(16.0, rel=0.05)
     assert 10.0 < b.voltage_v < 12.6
+
+
+def test_rotations_agree_with_gtsam():
+    """common/rotations.py's exp, log and left Jacobian against GTSAM's Rot3 (what companion/vo/ba.py uses)."""
+    import gtsam
+    from common.rotations import qexp, qlog, so3_left_jacobian
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-4, 0.3, 2.5):
+        for _ in range(50):
+            r = rng.standard_normal(3) * scale
+            R = gtsam.Rot3.Expmap(r).matrix()
+            assert np.allclose(quat_to_dcm(qexp(r)), R, atol=1e-12)
+            assert np.allclose(qlog(qexp(r)), gtsam.Rot3.Logmap(gtsam.Rot3(R)), atol=1e-9)
+            assert np.allclose(so3_left_jacobian(r), gtsam.Rot3.ExpmapDerivative(-r), atol=1e-9)

@@ -13,8 +13,8 @@ from pymavlink.dialects.v20 import development as mavlink
 from autopilot.fcu import ImuMean
 from common.errors import SflyError
 from common.rotations import dcm_to_quat
-from companion.ekf import dcm, qexp, qlog, qmul, qconj
-from companion.vision_nav import VisionNavConfig, VisionNavError, _left_jacobian, vo_measurement
+from common.rotations import qconj, qexp, qlog, qmul, so3_left_jacobian
+from companion.vision_nav import VisionNavConfig, VisionNavError, vo_measurement
 from companion.vo import VoResult, VoState
 from tools.fly import VISION_TAKEOFF_ALT_M, FlyOptions, run_flight
 from tools.vision_flight import check_path, rounded_rectangle, vision_path
@@ -171,7 +171,7 @@ def test_vo_pose_covariance_maps_to_the_filters_noise():
     # the left Jacobian: Exp(r + dr) = Exp(J_l dr) Exp(r)
     r, dr = np.array([0.3, -1.2, 0.8]), np.array([1e-6, -2e-6, 1.5e-6])
     lhs = qexp(r + dr)
-    rhs = qmul(qexp(_left_jacobian(r) @ dr), qexp(r))
+    rhs = qmul(qexp(so3_left_jacobian(r) @ dr), qexp(r))
     assert np.allclose(qlog(qmul(qconj(rhs), lhs)), 0.0, atol=1e-11)
 
 

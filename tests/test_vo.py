@@ -105,6 +105,16 @@ def test_gyro_integration_gives_the_camera_rotation():
     expect = cv2.Rodrigues(np.array([0.0, 0.0, -angle]))[0]
     assert np.allclose(R, expect, atol=1e-9)
     assert g.camera_rotation(0, 50_000_000, t, gyro) is None          # not covered by samples
+    # random rates and a bias: GTSAM's preintegration is the product of the intervals' exponentials
+    rng = np.random.default_rng(4)
+    t = np.arange(0, 40_000_001, 1_000_000, dtype=np.int64)
+    gyro = rng.normal(0.0, 0.8, (len(t), 3))
+    g.bias_rps = np.array([0.01, -0.02, 0.005])
+    R = np.eye(3)
+    for k in range(3, 37):
+        a, b = max(t[k], 3_400_000), min(t[k + 1], 36_333_333)
+        R = R @ cv2.Rodrigues((0.5 * (gyro[k] + gyro[k + 1]) - g.bias_rps) * (b - a) * 1e-9)[0]
+    assert np.allclose(g.camera_rotation(3_400_000, 36_333_333, t, gyro), (R_bc.T @ R @ R_bc).T, atol=1e-12)
 
 
 def test_camera_round_trip_and_rotation_invariant_descriptors():

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from airframes.spec import ImuNoise
-from companion.ekf import dcm, qconj, qexp, qmul
+from common.rotations import qconj, qexp, qmul, quat_to_dcm as dcm
 
 EARTH_RATE_RPS = 7.2921159e-5
 
@@ -198,7 +198,8 @@ def run_ekf(flight: Flight, ekf, imu: ImuData, poses: list[VoPose], vo: VoTruth,
     or with their arrival time when `as_current`) to `ekf` in time order. `gyro_bias`: the truth
     for the error state (default the sensor's: the filter takes the Earth's rate off itself).
     `before_pose(k, pose, ekf) -> pose or None` may replace or drop a pose (outliers, VO resets)."""
-    from companion.ekf import UpdateStatus, dcm as _dcm, error_state, filter_world_from_truth, nominal_state
+    from common.rotations import quat_to_dcm as _dcm
+    from companion.ekf import UpdateStatus, error_state, filter_world_from_truth, nominal_state
     bg = imu.bias_gyro_rps if gyro_bias is None else gyro_bias
     ts, dxs, Ps, nis = [], [], [], []
     statuses: dict = {}

@@ -1,4 +1,9 @@
-"""`sfly record`: a short survey written as a EuRoC data set and read back by our reader and evo."""
+"""`sfly record`: a EuRoC data set written and read back by our reader and evo.
+
+The one-vehicle recording here is 4 s (take-off: the survey node takes over at 8 s), enough for
+the EuRoC writer, evo and the Rerun recording. The survey itself (SurveyNode flying its path to
+the end, `survey_completed`, `collisions`) is checked on the team recording below
+(tests/conftest.py `team_recording`: three vehicles fly their surveys to the end)."""
 import subprocess
 
 import numpy as np

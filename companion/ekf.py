@@ -219,7 +219,10 @@ class EkfConfig:
     buffer_len: int = 512                   # IMU samples kept: 2.56 s at 200 Hz, 0.51 s at 1 kHz
     vision_time_offset_s: float = 0.0       # VO stamp minus true capture time (subtracted)
     # health
-    gate_probability: float = 0.9999        # NIS gate (chi-square, 6 dof)
+    gate_probability: float = 0.99992       # NIS gate (chi-square, 6 dof): 28.4, the gate the filter was
+    #                                         tuned with (Wilson-Hilferty's value for 0.9999 before the exact
+    #                                         quantile; the exact 0.9999 gate, 27.9, reset one vehicle of the
+    #                                         three-vehicle mission seven times in a row)
     max_consecutive_rejections: int = 15    # then reset (0.5 s of VO at 30 Hz)
     nis_window: int = 30                    # windowed NIS test over this many poses
     nis_window_probability: float = 0.999

@@ -172,13 +172,14 @@ def corner_stops(waypoints: np.ndarray, corner_deg: float) -> np.ndarray:
 
 def min_snap(waypoints_ned_m, *, yaw_rad: Sequence[float] | None = None, speed_mps: float = 1.0,
              accel_max_mps2: float = 2.0, segment_s: Sequence[float] | None = None,
-             corner_deg: float = 30.0) -> PolynomialTrajectory:
+             corner_deg: float = 30.0, climb_mps: float | None = None) -> PolynomialTrajectory:
     """The minimum-snap trajectory through waypoints (n, 3), at rest at both ends and at every
     corner sharper than `corner_deg` (180: never stop; pure turns on the spot always stop). Segment times:
     `segment_s` if given, else distance / speed (the first and last segments 1.5 times longer for
     the speed-up and slow-down), then all stretched by one factor until the sampled speed stays
-    within speed_mps and the acceleration within accel_max_mps2. Yaw (one per waypoint, NaN =
-    keep the previous heading) is unwrapped and splined on the same times."""
+    within speed_mps (and the vertical speed within climb_mps, if given) and the acceleration
+    within accel_max_mps2. Yaw (one per waypoint, NaN = keep the previous heading) is unwrapped
+    and splined on the same times."""
     w = np.asarray(waypoints_ned_m, dtype=float)
     if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2:
         raise TrajectoryError(f"min-snap needs at least two 3-D waypoints, got shape {w.shape}")
@@ -186,6 +187,8 @@ def min_snap(waypoints_ned_m, *, yaw_rad: Sequence[float] | None = None, speed_m
         raise TrajectoryError("waypoints must be finite numbers")
     if not (speed_mps > 0 and accel_max_mps2 > 0):
         raise TrajectoryError(f"speed {speed_mps} m/s and acceleration {accel_max_mps2} m/s^2 must be positive")
+    if climb_mps is not None and not climb_mps > 0:
+        raise TrajectoryError(f"climb rate {climb_mps} m/s must be positive")
     keep = np.concatenate([[True], np.linalg.norm(np.diff(w, axis=0), axis=1) > 1e-6])
     yaw = np.zeros(len(w)) if yaw_rad is None else np.asarray(yaw_rad, dtype=float)
     if len(yaw) != len(w):
@@ -200,6 +203,8 @@ def min_snap(waypoints_ned_m, *, yaw_rad: Sequence[float] | None = None, speed_m
             raise TrajectoryError("all waypoints are at the same place and heading")
         d = np.linalg.norm(np.diff(w, axis=0), axis=1)
         T = np.maximum(d / speed_mps, np.abs(np.diff(yaw)) / math.radians(45.0))
+        if climb_mps is not None:
+            T = np.maximum(T, np.abs(np.diff(w[:, 2])) / climb_mps)
         T = np.maximum(T, 0.5)
         # legs that start or end at rest need time to speed up and slow down
         rest = np.concatenate([[True], corner_stops(w, corner_deg) if len(w) > 2 else [], [True]]).astype(bool)
@@ -215,6 +220,8 @@ def min_snap(waypoints_ned_m, *, yaw_rad: Sequence[float] | None = None, speed_m
         v_peak = float(np.max(np.linalg.norm(s.v_ned_mps, axis=1)))
         a_peak = float(np.max(np.linalg.norm(s.a_ned_mps2, axis=1)))
         scale = max(v_peak / speed_mps, math.sqrt(a_peak / accel_max_mps2))
+        if climb_mps is not None:
+            scale = max(scale, float(np.max(np.abs(s.v_ned_mps[:, 2]))) / climb_mps)
         if scale <= 1.0 + 1e-3 or segment_s is not None:
             return traj
         T = T * min(scale, 2.0) * 1.01
@@ -474,10 +481,12 @@ class SetpointStream:
 
 @dataclass(frozen=True)
 class Waypoints:
-    """Local NED waypoints with a heading each (NaN: keep) and a cruise speed."""
+    """Local NED waypoints with a heading each (NaN: keep), a cruise speed and, optionally, a
+    limit on the vertical speed."""
     p_ned_m: np.ndarray                   # (n, 3)
     yaw_rad: np.ndarray                   # (n,)
     speed_mps: float
+    climb_mps: float | None = None        # up and down (None: the cruise speed alone)
 
     def trajectory(self, start_ned_m=None, start_yaw_rad: float = 0.0, accel_max_mps2: float = 2.0):
         """Minimum snap from `start_ned_m` (e.g. where the vehicle is) through the waypoints."""
@@ -485,7 +494,8 @@ class Waypoints:
         if start_ned_m is not None:
             p = np.vstack([np.asarray(start_ned_m, dtype=float), p])
             yaw = np.concatenate([[start_yaw_rad], yaw])
-        return min_snap(p, yaw_rad=yaw, speed_mps=self.speed_mps, accel_max_mps2=accel_max_mps2)
+        return min_snap(p, yaw_rad=yaw, speed_mps=self.speed_mps, accel_max_mps2=accel_max_mps2,
+                        climb_mps=self.climb_mps)
 
 
 def waypoints_from_mission(items, home, *, speed_mps: float = 2.0, takeoff_alt_m: float = 2.5) -> Waypoints:

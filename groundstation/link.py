@@ -291,12 +291,14 @@ class Plan:
     speed_mps: float
     land_ns: int = -1                          # land then (-1: not said)
     frame: str = "map"
+    climb_mps: float | None = None             # the vertical speed limit along the path (None: speed_mps alone)
 
     def to_bytes(self) -> bytes:
         return json.dumps({"id": int(self.id), "kind": self.kind, "frame": self.frame, "due_ns": int(self.due_ns),
                            "land_ns": int(self.land_ns),
                            "waypoints_ned_m": np.asarray(self.waypoints_ned_m, float).round(6).tolist(),
-                           "yaw_rad": float(self.yaw_rad), "speed_mps": float(self.speed_mps)}).encode()
+                           "yaw_rad": float(self.yaw_rad), "speed_mps": float(self.speed_mps),
+                           "climb_mps": None if self.climb_mps is None else float(self.climb_mps)}).encode()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> Plan:
@@ -310,8 +312,11 @@ class Plan:
                 raise ValueError(f"speed {speed} m/s out of (0, 10]")
             if d["frame"] != "map":
                 raise ValueError(f"frame {d['frame']!r} (only 'map')")
+            climb = d.get("climb_mps")
+            if climb is not None and not 0.0 < float(climb) <= 10.0:
+                raise ValueError(f"climb rate {climb} m/s out of (0, 10]")
             return cls(int(d["id"]), str(d["kind"]), int(d["due_ns"]), w, float(d["yaw_rad"]), speed,
-                       int(d.get("land_ns", -1)), "map")
+                       int(d.get("land_ns", -1)), "map", None if climb is None else float(climb))
         except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
             raise LinkError(f"PLAN: not a plan ({type(exc).__name__}: {exc})") from None
 

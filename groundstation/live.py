@@ -56,6 +56,7 @@ class LiveConfig:
     plan_due_s: float = math.inf      # the first vehicle flies its CAO path from then
     hold_s: float = 10.0              # every vehicle at its pose this long before the landing
     plan_speed_mps: float = 2.0       # as the exploration's (2.5 m/s), a little slower: the poses are the goal
+    plan_climb_mps: float | None = 0.7    # up and down along the paths (a downward camera's VO loses a fast climb)
     plan_margin_s: float = 4.0        # added to each path's flight time before the next vehicle goes
     vehicles: int = 3                 # CAO places this many (those that are still flying, at most)
     seed: int = 1
@@ -453,14 +454,15 @@ class LiveStation:
             # its flight as the vehicle will fly it: minimum snap from where it is through the path
             yaw = np.full(len(path), np.nan)
             yaw[-1] = 0.0
-            traj = Waypoints(path, yaw, self.cfg.plan_speed_mps).trajectory(np.asarray(poses["start"][k], float), 0.0)
+            traj = Waypoints(path, yaw, self.cfg.plan_speed_mps, self.cfg.plan_climb_mps).trajectory(
+                np.asarray(poses["start"][k], float), 0.0)
             schedule.append((name, k, path, due))
             due += traj.duration_s + self.cfg.plan_margin_s
         land_s = due + self.cfg.hold_s
         for name, k, path, due_s in schedule:
             goal = poses["vehicles"][k]
             p = Plan(k + 1, "cao", int(round(due_s * 1e9)), path, 0.0, self.cfg.plan_speed_mps,
-                     land_ns=int(round(land_s * 1e9)))
+                     land_ns=int(round(land_s * 1e9)), climb_mps=self.cfg.plan_climb_mps)
             self.plans[name] = p
             if not self.server.send_plan(name, p):
                 self.errors.append(f"{name}: no link to send its plan")

@@ -1,5 +1,6 @@
 """The ground link (groundstation/link.py): wire format, bad frames counted, a real TCP server and
 clients on loopback, reconnection after a cut, bounded queues, bad input the server survives."""
+import dataclasses
 import socket
 import time
 
@@ -260,9 +261,11 @@ def test_image_and_plan_payloads_round_trip_and_refusals():
     p = Plan(2, "cao", 5_000_000_000, np.array([[0.0, 0.0, -4.0], [3.0, 1.0, -6.0]]), 0.5, 1.0, land_ns=9)
     q = Plan.from_bytes(p.to_bytes())
     assert (q.id, q.kind, q.due_ns, q.land_ns, q.speed_mps) == (2, "cao", 5_000_000_000, 9, 1.0)
-    assert np.allclose(q.waypoints_ned_m, p.waypoints_ned_m)
+    assert np.allclose(q.waypoints_ned_m, p.waypoints_ned_m) and q.climb_mps is None
+    assert Plan.from_bytes(dataclasses.replace(p, climb_mps=0.7).to_bytes()).climb_mps == 0.7
     for bad in (b"{", b'{"id": 1}', p.to_bytes().replace(b'"map"', b'"world"'),
-                p.to_bytes().replace(b'"speed_mps": 1.0', b'"speed_mps": -1')):
+                p.to_bytes().replace(b'"speed_mps": 1.0', b'"speed_mps": -1'),
+                dataclasses.replace(p, climb_mps=0.0).to_bytes()):
         with pytest.raises(LinkError, match="PLAN"):
             Plan.from_bytes(bad)
 

@@ -243,3 +243,18 @@ def test_setpoint_stream_extrapolates_the_newest_setpoint():
     assert not s.on_message(_setpoint_msg(0x1C0, frame=mavlink.MAV_FRAME_BODY_NED), 12.0)
     assert not s.on_message(_setpoint_msg(0x7 | 0x1C0), 12.0)
     assert s.rejected == 2 and s.received == 2
+
+
+def test_min_snap_holds_a_climb_limit():
+    """A survey's climb with a turn, as the mission's exploration flies it: vertical speed within
+    climb_mps, the horizontal cruise unchanged where the legs are level."""
+    w = np.array([[0.0, 0.0, -3.0], [0.0, 0.0, -7.5], [6.0, -6.0, -7.5], [12.0, -6.0, -7.5]])
+    yaw = np.array([0.0, np.radians(80.0), np.nan, np.nan])
+    free = min_snap(w, yaw_rad=yaw, speed_mps=2.0)
+    held = min_snap(w, yaw_rad=yaw, speed_mps=2.0, climb_mps=0.7)
+    t = np.linspace(0.0, held.duration_s, 2000)
+    vz = np.abs(held.sample(t).v_ned_mps[:, 2])
+    assert vz.max() <= 0.7 * 1.01 < np.abs(free.sample(np.linspace(0, free.duration_s, 2000)).v_ned_mps[:, 2]).max()
+    assert np.allclose(held.sample(np.array([held.duration_s])).p_ned_m[0], w[-1], atol=1e-6)
+    with pytest.raises(TrajectoryError, match="climb"):
+        min_snap(w, speed_mps=2.0, climb_mps=0.0)

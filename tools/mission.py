@@ -67,6 +67,8 @@ class MissionOptions:
     map_time_s: float = 30.0          # simulation time between the exploration's end and the first plan
     hold_s: float = 10.0              # at the CAO poses, every vehicle there, before the landing
     plan_speed_mps: float = 2.0       # along the paths to the CAO poses
+    climb_mps: float = 0.7            # vertical speed limit in the exploration and on the CAO paths
+    explore_speed_mps: float = 2.0    # the exploration's cruise (the survey's 2.5 m/s was ~1.8 flown, its climbs held it)
     build_every_s: float = 30.0
     plan_wait_s: float = 900.0        # wall time a vehicle waits for its plan at the due time
     ground: bool = True               # False: no ground station (the baseline: VO + EKF alone, hold, land)
@@ -118,16 +120,18 @@ def schedule(o: MissionOptions) -> Schedule:
     paths = team_paths(o.seed, o.vehicles, ObstacleHeights(terrain), dataclasses.replace(survey, pads_ne_m=tuple(pads)))
     explore = []
     for p in paths:
-        plan = exploration_plan(p)
+        plan = exploration_plan(p, o.climb_mps, o.explore_speed_mps)
         explore.append(plan.waypoints.trajectory((0.0, 0.0, -VISION_TAKEOFF_ALT_M), 0.0, plan.accel_max_mps2).duration_s)
     end = EXPLORE_START_S + 1.0 + max(explore) + EXPLORE_MARGIN_S
     first = min(o.build_every_s, 0.5 * end)
     return Schedule(paths, pads, explore, float(end), float(end + o.map_time_s), float(first))
 
 
-def exploration_plan(path):
+def exploration_plan(path, climb_mps: float | None = None, speed_mps: float | None = None):
     """A survey path as the offboard node flies it on vision: minimum snap through its waypoints,
-    the long legs split every 3 m (a polynomial over a long leg bows off the line)."""
+    the long legs split every 3 m (a polynomial over a long leg bows off the line), climbing and
+    descending at most climb_mps (the downward camera's monocular VO lost track in climbs at
+    1.75 m/s with a turn)."""
     from companion.offboard_control import WaypointPlan
     from companion.trajectory import Waypoints
     from tools.vision_flight import _densify
@@ -137,7 +141,8 @@ def exploration_plan(path):
     yaw = np.full(len(p), np.nan)
     for k in range(len(w)):
         yaw[int(np.argmin(np.linalg.norm(p - w[k, :3], axis=1)))] = w[k, 3]
-    return WaypointPlan(Waypoints(p, yaw, float(path.speed_mps)))
+    speed = float(path.speed_mps) if speed_mps is None else min(float(path.speed_mps), speed_mps)
+    return WaypointPlan(Waypoints(p, yaw, speed, climb_mps))
 
 
 # --------------------------------------------------------------------------- a vehicle
@@ -214,7 +219,7 @@ def run_vehicle(job: VehicleJob) -> dict:
     tlog = TlogWriter(out / "companion.tlog")
     v.fcu.add_link(MavEndpoint(b, sysid=sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
     node = OffboardControlNode(MavEndpoint(a, sysid=sysid, compid=191, tlog=tlog, clock_us=sim.clock_us), sysid,
-                               controller, exploration_plan(sched.paths[k]), thrust_max_total_n=af.thrust_max_total_n,
+                               controller, exploration_plan(sched.paths[k], o.climb_mps, o.explore_speed_mps), thrust_max_total_n=af.thrust_max_total_n,
                                n_rotors=len(af.rotors),
                                cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=EXPLORE_START_S, hand_back=False))
     if client is not None and not client.wait_connected(30.0):
@@ -267,7 +272,7 @@ def run_vehicle(job: VehicleJob) -> dict:
                 else:
                     yaw = np.full(len(path), np.nan)
                     yaw[-1] = plan.yaw_rad
-                    if node.replan(WaypointPlan(Waypoints(path, yaw, plan.speed_mps))):
+                    if node.replan(WaypointPlan(Waypoints(path, yaw, plan.speed_mps, plan.climb_mps))):
                         plan_started_s = t_s
                         events.append((t_s, f"flying plan {plan.id}"))
                         land_s = plan.land_ns * 1e-9 if plan.land_ns >= 0 else None
@@ -354,7 +359,7 @@ def start_ground(out: Path, o: MissionOptions):
     sched = schedule(o)
     cfg = LiveConfig(first_build_s=sched.first_build_s, build_every_s=o.build_every_s,
                      explore_end_s=sched.explore_end_s, plan_due_s=sched.plan_due_s, hold_s=o.hold_s,
-                     plan_speed_mps=o.plan_speed_mps, vehicles=o.vehicles, seed=o.seed)
+                     plan_speed_mps=o.plan_speed_mps, plan_climb_mps=o.climb_mps, vehicles=o.vehicles, seed=o.seed)
     return LiveStation(out, o.ground_listen, [f"mav{k + 1}" for k in range(o.vehicles)], cfg, solve=solve,
                        on_final=_map_files)
 

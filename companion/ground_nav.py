@@ -94,6 +94,7 @@ class GroundNav:
         self._fixes: list[tuple[np.ndarray, np.ndarray]] = []   # (T_local_body, T_map_body) before alignment
         self.T_map_local: np.ndarray | None = None
         self.rebased = False                          # the filter's world is the map's
+        self.aligned_s: float | None = None           # simulation time of the first alignment (the rebase)
         self.fix_rows: list[tuple[float, np.ndarray, bool]] = []   # (stamp s, T_map_body, applied)
         self._stereo: dict[int, dict[str, np.ndarray]] = {}      # stamp -> camera -> image, waiting for cam0's pose
         self.link_down = False        # a fault injector's, in simulation time: nothing goes out, nothing comes in
@@ -250,6 +251,8 @@ class GroundNav:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = Rz, t.mean(axis=0)
         self.T_map_local = T
+        if self.aligned_s is None:
+            self.aligned_s = now_ns * 1e-9
         self.stats.alignments += 1
         log.info("ground: local frame in the map: heading %.1f deg, offset %s m", math.degrees(psi),
                  np.round(T[:3, 3], 2).tolist())
@@ -279,5 +282,6 @@ class GroundNav:
         return {"sent": s.sent, "answered": s.answered, "accepted": s.accepted, "refused": s.refused,
                 "applied": s.applied, "rejected_by_filter": s.rejected_by_filter, "late": s.late,
                 "unanswered": s.unanswered, "aligned": self.T_map_local is not None, "rebased": self.rebased,
+                "aligned_s": self.aligned_s,
                 "wait_s_max": float(w.max()), "images_sent": s.images_sent, "stereo_pairs_sent": s.stereo_pairs_sent,
                 "stereo_unposed": s.stereo_unposed, "link": self.client.summary()}

@@ -572,8 +572,11 @@ def mission_figures(out: Path, o: MissionOptions, sched: Schedule, results: list
             gt = read_tum(folder / "groundtruth.tum")
         except (OSError, ValueError):
             est, gt = np.zeros((0, 8)), np.zeros((0, 8))
+        # the global estimate from the vehicle's first alignment on: the rows before it are its
+        # local estimate taken through that alignment, which carries the drift of its time
+        t0 = (r.get("ground") or {}).get("aligned_s")
         if len(est) and len(gt):
-            sel = (est[:, 0] >= gt[0, 0]) & (est[:, 0] <= gt[-1, 0])
+            sel = (est[:, 0] >= gt[0, 0]) & (est[:, 0] <= gt[-1, 0]) & (est[:, 0] >= (t0 if t0 is not None else -math.inf))
             e = est[sel]
             g = np.column_stack([np.interp(e[:, 0], gt[:, 0], gt[:, 1 + i]) for i in range(3)])
             per[name] = (e, g)
@@ -600,7 +603,8 @@ def mission_figures(out: Path, o: MissionOptions, sched: Schedule, results: list
               "real_time_factor": r.get("real_time_factor"),
               "final_drift_local_m": nav.get("final_drift_m"), "path_length_m": nav.get("path_length_m"),
               "vo_losses": nav.get("vo_losses"), "keyframes_sent": g.get("sent"), "localised": g.get("accepted"),
-              "applied": g.get("applied"), "aligned": g.get("aligned"), "events": r.get("events")}
+              "applied": g.get("applied"), "aligned": g.get("aligned"), "aligned_s": g.get("aligned_s"),
+              "events": r.get("events")}
         if name in per:
             e, gg = per[name]
             d = np.linalg.norm(e[:, 1:4] @ R.T + t - gg, axis=1)

@@ -52,6 +52,9 @@ def vehicle_tracks(out: Path, summary: dict) -> dict:
         f = out / name
         gt, est = _read_tum(f / "groundtruth.tum"), _read_tum(f / "estimate.tum")
         gtl, estl = _read_tum(f / "groundtruth_local.tum"), _read_tum(f / "estimate_local.tum")
+        t0 = summary["per_vehicle"][name].get("aligned_s")
+        if t0 is not None and len(est):
+            est = est[est[:, 0] >= t0]                      # its global estimate: from its first alignment on
         ew = np.column_stack([est[:, 0], est[:, 1:4] @ R.T + t]) if len(est) else np.zeros((0, 4))
         tracks[name] = (gt, ew, estl, gtl)
     return tracks

@@ -597,8 +597,8 @@ def mission_figures(out: Path, o: MissionOptions, sched: Schedule, results: list
         name = f"mav{k + 1}"
         if not r:
             continue
-        nav = r.get("navigation", {})
-        g = r.get("ground", {})
+        nav = r.get("navigation") or {}
+        g = r.get("ground") or {}
         pv = {"landed": r.get("landed"), "sim_time_s": r.get("sim_time_s"), "wall_time_s": r.get("wall_time_s"),
               "real_time_factor": r.get("real_time_factor"),
               "final_drift_local_m": nav.get("final_drift_m"), "path_length_m": nav.get("path_length_m"),

@@ -555,13 +555,19 @@ class GroundLinkClient:
                     next_try = now + self.retry_s
             if conn is not None:
                 clock = self.clock_ns                 # read before the queue: all it covers is queued
-                while (item := self._out.get()) is not None:
+                # into the connection only while it has room (the socket drains it): what waits
+                # stays in the queue the caller sized, where a drop is counted
+                room = conn.out.maxlen - 2            # kept for a HEARTBEAT
+                while len(conn.out) < room and (item := self._out.get()) is not None:
                     conn.send(item[0], item[2], item[1])
                     if item[0] == MSG_KEYFRAME:
                         self.stats.keyframes_sent += 1
                     else:
                         self.stats.images_sent += 1
-                if now - last_beat >= HEARTBEAT_S or clock - self._told_ns >= CLOCK_STEP_S * 1e9:
+                # a HEARTBEAT says everything stamped up to its clock has been sent: not while
+                # frames queued before it still wait
+                if len(self._out) == 0 and (now - last_beat >= HEARTBEAT_S
+                                            or clock - self._told_ns >= CLOCK_STEP_S * 1e9):
                     conn.send(MSG_HEARTBEAT, b"", clock)
                     self._told_ns = clock
                     last_beat = now

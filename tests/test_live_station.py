@@ -84,6 +84,7 @@ def _replay(team, out, order, pause_s, seed):
         assert wait_until(answered, 180.0, poll_s=0.05), ({n: len(v) for n, v in got.items()}, n_kf,
                                                           st.summary()["link"])
         assert all(c.stats.receive_dropped == 0 and c.stats.send_dropped == 0 for c in clients.values())
+        assert st.wait_final(600.0)                   # the final (dense) build, into the map folder
     finally:
         for c in clients.values():
             c.close()

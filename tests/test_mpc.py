@@ -277,7 +277,7 @@ def test_forced_solver_failure_falls_back_to_pid_and_the_vehicle_keeps_flying(ca
 
 def test_a_budget_of_zero_makes_every_step_an_overrun_and_the_pid_flies():
     plan = TrajectoryPlan(min_snap([[0, 0, -2], [3, 0, -2.5]], speed_mps=1.5))
-    r, node = fly_run(None, FlyOptions(budget_ms=0.0), plan=plan, name="leg")
+    r, node = fly_run(None, FlyOptions(budget_ms=0.0, budget_clock="cpu"), plan=plan, name="leg")
     assert r["fallback_switches"] == 1 and r["fallback_steps"] == r["solves"] - 0
     assert {row.source for row in node.rows} == {"PID"}
     assert "budget 0.00 ms" in r["fallback_events"][0][1]

@@ -16,7 +16,9 @@ moment points at the rotor's arm and the collective drops by d. Each rotor's col
 is fitted to the residual; a rotor is declared failed when the fit explains most of
 the residual, the thrust it has lost exceeds a share of what it should give, and
 both hold for a trigger time. Wind, drag and payload errors act on the collective
-or on every arm alike and so fit no single rotor.
+or on every arm alike and so fit no single rotor. Only a loss counts: a residual that fits a
+rotor giving more thrust than commanded (the ground pushing one leg up at touchdown) is not a
+failure.
 """
 from __future__ import annotations
 
@@ -113,10 +115,12 @@ class RotorFailureDetector:
         self.loss_n = loss = [-pj / nj for pj, nj in zip(proj, n2)]                # thrust each rotor would have lost
         self.fit = fit = [pj * pj / (nj * rr) for pj, nj in zip(proj, n2)] if rr > 1e-12 else [0.0] * self.n
         fit_min = cfg.fit_min
-        score = [abs(l) * (f >= fit_min) for l, f in zip(loss, fit)]
-        i = score.index(max(score))                              # numpy.argmax: the first largest
+        # thrust lost only (a positive loss): a push the commands do not explain, such as the
+        # ground's on one leg at touchdown, fits a rotor giving more thrust than it should
+        score = [max(l, 0.0) * (f >= fit_min) for l, f in zip(loss, fit)]
+        i = score.index(max(score))                              # the first largest, as numpy.argmax
         threshold = max(cfg.min_loss_n, cfg.loss_fraction * abs(f_exp[i]))
-        ratio = abs(loss[i]) / threshold if fit[i] >= fit_min else 0.0
+        ratio = max(loss[i], 0.0) / threshold if fit[i] >= fit_min else 0.0
         self.peak_ratio = max(self.peak_ratio, ratio)
         if ratio >= 1.0:
             self._held_s = self._held_s + dt_s if i == self._candidate else dt_s

@@ -164,3 +164,28 @@ def test_no_false_detection_in_aggressive_healthy_flight():
     speeds = np.array(g.sim.vehicles[0].record.truth_array())
     v = np.diff(speeds[:, 1:4], axis=0) / np.diff(speeds[:, 0])[:, None]
     assert np.linalg.norm(v, axis=1).max() > 4.0                      # it really was aggressive
+
+
+@pytest.mark.parametrize("extra_n, found", [(-2.0, True), (2.0, False)])
+def test_the_detector_takes_lost_thrust_only(extra_n, found):
+    """The wrench of one rotor off by extra_n N, fed to the detector as the IMU would see it (a
+    constant angular acceleration, the specific force along -z): a loss (negative) is rotor 2's
+    failure; a push (positive: the ground on one leg at touchdown) fits rotor 2 as well, and is not."""
+    from autopilot.failure_detector import RotorFailureDetector
+    from autopilot.mixer import effectiveness_matrix
+    af = load("firefly")
+    fd = RotorFailureDetector(af)
+    hover = math.sqrt(af.mass_kg * 9.80665 / 6 / af.motor.thrust_max_n)
+    cmd = [hover] * 6
+    fd.prime(cmd)
+    B = effectiveness_matrix(af)
+    J = np.array([af.ixx_kgm2, af.iyy_kgm2, af.izz_kgm2])
+    alpha = B[:3, 1] * extra_n / J
+    T = 6 * af.motor.thrust_max_n * hover * hover
+    out = None
+    for k in range(1, 200):
+        w = alpha * k * 1e-3
+        out = fd.update(w, (0.0, 0.0, -(T + extra_n) / af.mass_kg), cmd, 1e-3)
+        if out is not None:
+            break
+    assert (out == 1) if found else (out is None and fd.failed is None)

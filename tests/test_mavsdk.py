@@ -18,7 +18,7 @@ from tools.sim import Simulation  # noqa: E402
 
 
 @contextmanager
-def flying_sim(port: int, vehicles: int = 1, speed: float = 1.0):
+def flying_sim(port: int, vehicles: int = 1, speed: float = 3.0):
     sc = dataclasses.replace(Scenario(), plan=(), vehicles=vehicles)
     sim = Simulation(sc, gcs_url=f"udpout:127.0.0.1:{port}", speed=speed)
     stop = threading.Event()

@@ -57,6 +57,7 @@ BARO_BITS = 0x200 | 0x800 | 0x1000
 MOCAP_MAX_AGE_S = 0.3
 BARO_AIDED_AGE_S = 0.5               # an external position this fresh: learn the baro's offset, else fuse it
 BARO_OFFSET_TAU_S = 10.0
+SIM_GREET_EVERY_S = 1.0             # the greeting repeats (wall clock, booting only) until the first HIL_SENSOR
 SENSOR_MAX_AGE_S = 1.0
 VERSION = (0, 3, 0)                  # flight_sw_version: major.minor.patch, release
 
@@ -174,7 +175,7 @@ class Fcu:
         self.motor_cmd = [0.0] * len(airframe.rotors)
         self._last_sim_wall = time.monotonic()
         self._sim_silent_reported = False
-        self._greeted_sim = False
+        self._greeted_sim_wall = -math.inf          # when the simulator was last greeted (wall clock)
         self.hil_sensor_count = 0
         self.handler_errors = 0
 
@@ -227,8 +228,8 @@ class Fcu:
     # ------------------------------------------------------------------ I/O
     def spin(self) -> int:
         """Handle everything that has arrived on every link; returns HIL_SENSOR messages handled."""
-        if not self._greeted_sim:
-            self._greet_sim()
+        if self.hil_sensor_count == 0 and time.monotonic() - self._greeted_sim_wall >= SIM_GREET_EVERY_S:
+            self._greet_sim()       # again until the simulator answers: a UDP greeting sent before it listened is lost
         handled = 0
         for msg in self.sim.receive():
             kind = msg.get_type()
@@ -270,7 +271,7 @@ class Fcu:
                                          mavlink.MAV_STATE_BOOT))
         self.sim.send(m.command_long_encode(0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                             mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 5000, 0, 0, 0, 0, 0))
-        self._greeted_sim = True
+        self._greeted_sim_wall = time.monotonic()
 
     # ------------------------------------------------------------------ LLP
     def _on_hil_sensor(self, msg) -> None:

@@ -321,7 +321,10 @@ class HilBridge:
                 while not self.collect():
                     if self.lockstep is None and time.monotonic() >= deadline_boot:
                         break     # booting autopilot: pace at the HIL rate without waiting
-                    self.ep.wait(min(0.05, self.cfg.resend_after_s))
+                    wait_s = min(0.05, self.cfg.resend_after_s)
+                    if self.lockstep is None:          # booting: no longer than this exchange's period
+                        wait_s = min(wait_s, max(0.0, deadline_boot - time.monotonic()))
+                    self.ep.wait(wait_s)
                     if self.lockstep is not None:
                         self.check_peer()
                         if (give_up_after_s is not None and self._silent_since_wall is not None

@@ -305,3 +305,25 @@ def test_mavproxy_connects_and_fetches_every_parameter(udp_port, tmp_path):
     text = "".join(got)
     assert want in text, text[-2000:]
     assert "Takeoff to 2.0 m" in text or "Armed" in text              # STATUSTEXT shown as "AP: ..."
+
+
+def test_an_autopilot_started_before_the_bridge_over_udp_still_meets_it(udp_port, tmp_path):
+    """Over UDP the autopilot's first greeting is lost when the bridge is not listening yet (a
+    loaded machine starts the bridge's process slowly): the FCU greets again every second until
+    the simulator answers, so the start order does not matter."""
+    autopilot = Proc(["autopilot", "--sim", f"udpout:127.0.0.1:{udp_port}", "--gcs", "none"])
+    try:
+        time.sleep(4.0)                                     # the autopilot is up and greeting nobody
+        bridge = Proc(["bridge", "--autopilot", f"udpin:127.0.0.1:{udp_port}", "--duration", "2",
+                       "--out", str(tmp_path)])
+        try:
+            assert bridge.p.wait(timeout=280) == 0, "".join(bridge.stderr)
+        finally:
+            bridge.stop()
+    finally:
+        autopilot.stop()
+    log = mavutil.mavlink_connection(str(tmp_path / "hil.tlog"))
+    answers = 0
+    while (m := log.recv_match(type="HIL_ACTUATOR_CONTROLS")) is not None:
+        answers += bool(m.flags & 1)
+    assert answers > 1500                                   # lockstep from early in the 2000 exchanges

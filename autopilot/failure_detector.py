@@ -51,10 +51,8 @@ class RotorFailureDetector:
         self.arm_m = float(np.mean([r.arm_m for r in airframe.rotors]))
         # rotor signatures in [Mx / arm, My / arm, T] (yaw is too weak to identify a rotor)
         sig = np.vstack([self.B[0] / self.arm_m, self.B[1] / self.arm_m, self.B[3]])
-        self._sig = sig
-        self._sig_norm2 = np.sum(sig * sig, axis=0)
         self._sig_cols = [tuple(col) for col in sig.T.tolist()]
-        self._sig_norm2_l = self._sig_norm2.tolist()
+        self._sig_norm2_l = np.sum(sig * sig, axis=0).tolist()
         self.reset()
 
     def reset(self) -> None:

@@ -141,6 +141,12 @@ class CameraSpec:
     noise_sigma: float = 1.0              # read noise, DN (1-sigma)
     motion_blur: bool = False             # average sub-renders across the exposure
 
+    def exposure_closed(self, n: int, t_s: float) -> bool:
+        """Whether frame n (triggered at n / rate_hz) has closed its exposure by t_s: the bridge's rig
+        captures it at the first exchange where this holds, and a companion in another process
+        knows from it which frames an exchange brings (common.lockstep)."""
+        return n / self.rate_hz + self.exposure.exposure_s <= t_s
+
     def __post_init__(self):
         if self.width_px < 2 or self.height_px < 2:
             raise CameraSpecError(f"camera {self.name}: image {self.width_px}x{self.height_px} px is too small")

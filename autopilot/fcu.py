@@ -151,6 +151,7 @@ class Fcu:
             self.signing = SigningService(KeyStore(Path(cfg.state_dir).parent), sysid=cfg.sysid, compid=cfg.compid)
             self.services.insert(0, self.signing)
         self.links: list[MavEndpoint] = []
+        self.gates: dict = {}             # id(endpoint) -> common.lockstep.FcuGate, the lockstep links
         self.streams: list[LinkStreams] = []
         self._gcs_streams: list[LinkStreams] = []
         for ep in links:
@@ -177,14 +178,20 @@ class Fcu:
         self._sim_silent_reported = False
         self._greeted_sim_wall = -math.inf          # when the simulator was last greeted (wall clock)
         self.hil_sensor_count = 0
+        self.hil_repeats = 0             # HIL_SENSORs the bridge sent again (a slow answer): answered, not ticked
         self.handler_errors = 0
 
     # ------------------------------------------------------------------ wiring
-    def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None, *, internal: bool = False) -> None:
+    def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None, *, internal: bool = False,
+                 lockstep: bool = False, name: str = "companion") -> None:
         """A vehicle link; without `rates_hz` it is a GCS link, streaming at the SR_* parameters' rates.
         External links sign and verify with the vehicle's key when it has one; an `internal` link
-        (in-process, a secure channel by construction) does not."""
+        (in-process, a secure channel by construction) does not. A `lockstep` link is a companion's
+        in another process, kept in step with the HIL exchanges (common.lockstep)."""
         self.links.append(ep)
+        if lockstep:
+            from common.lockstep import FcuGate
+            self.gates[id(ep)] = FcuGate(ep, name=f"vehicle {self.cfg.sysid}: {name}")
         if self.signing is not None and not internal:
             self.signing.attach(ep, link_id=len(self.links) - 1)
         streams = LinkStreams(ep, self._builders(), rates_hz or DEFAULT_RATES_HZ | stream_rates_from_params(self.params))
@@ -234,6 +241,10 @@ class Fcu:
         for msg in self.sim.receive():
             kind = msg.get_type()
             if kind == "HIL_SENSOR":
+                if msg.time_usec == self.t_us:        # sent again while we were slow: answer again, no tick
+                    self.hil_repeats += 1
+                    self._send_controls()
+                    continue
                 self._on_hil_sensor(msg)
                 handled += 1
             elif kind == "ODOMETRY":
@@ -245,8 +256,17 @@ class Fcu:
             if self._sim_silent_reported:
                 log.warning("simulator on %s answering again", self.sim.link.url)
                 self._sim_silent_reported = False
+        gates = self.gates
         for ep in self.links:
-            for msg in ep.receive():
+            gate = gates.get(id(ep)) if gates else None
+            if gate is None:
+                msgs = ep.receive()
+            elif handled:
+                msgs = gate.due(self.t_us)        # what the companion sent for this exchange
+            else:
+                gate.buffer()                     # not between exchanges: it waits for the next one
+                continue
+            for msg in msgs:
                 try:
                     self._on_vehicle_message(ep, msg)
                 except Exception:       # a malformed or unexpected message must not stop the vehicle
@@ -254,6 +274,9 @@ class Fcu:
                     log.exception("vehicle %d: handling %s failed", self.cfg.sysid, msg.get_type())
         for service in self.services:   # also while the simulator is absent: a GCS may still list parameters
             service.service(self.t_us)
+        if handled and gates:
+            for gate in gates.values():
+                gate.tick(self.t_us)
         return handled
 
     def check_sim_alive(self) -> bool:

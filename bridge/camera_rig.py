@@ -77,9 +77,9 @@ class CameraRig:
             self._hist.popleft()
         for i, m in enumerate(self.models):
             while True:
-                t_open = self._next_k[i] / m.spec.rate_hz
-                if t_open + m.spec.exposure.exposure_s > t_s:
+                if not m.spec.exposure_closed(self._next_k[i], t_s):
                     break
+                t_open = self._next_k[i] / m.spec.rate_hz
                 self._next_k[i] += 1
                 if t_open < self._hist[0][0] - 1e-9:
                     continue                                  # before the rig started: no pose to render

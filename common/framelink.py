@@ -87,25 +87,60 @@ def encode(frame: WireFrame) -> bytes:
 class FrameSender:
     """Queues frames and writes them to a link without blocking; drops the oldest when full."""
 
-    def __init__(self, link: Link, max_queued: int = 4, frame_bytes_hint: int = 752 * 480 * 4):
+    def __init__(self, link: Link, max_queued: int = 4, frame_bytes_hint: int = 752 * 480 * 4, *,
+                 lossless: bool = False):
         self.link = link
         if hasattr(link, "tx_queue_max_bytes"):           # a stream link: let it hold a frame or two in flight
             link.tx_queue_max_bytes = max(link.tx_queue_max_bytes, 2 * (frame_bytes_hint + HEADER_BYTES))
         self._queue: deque[bytes] = deque()
+        # lossless: a companion in lockstep reads every frame before the simulation moves on, so the
+        # queue is bounded by the lockstep; frames are dropped only once its reader has gone
+        self.lossless = lossless
         self._max = max_queued
+        self._was_up = False
         self._partial = b""
         self.sent = 0
         self.dropped = 0
 
     def send(self, frame: WireFrame) -> None:
-        if len(self._queue) >= self._max:
+        if len(self._queue) >= self._max and not self.lossless:
             self._queue.popleft()
             self.dropped += 1
         self._queue.append(encode(frame))
         self.flush()
+        if self.lossless:
+            self._drain()
+
+    def _drain(self) -> None:
+        """Lossless: block until every queued frame is out (the reader drains the link whenever it
+        waits), or its reader has gone."""
+        import select
+        while True:
+            self.flush()
+            if not self._queue and (not hasattr(self.link, "flush_pending") or self.link.flush_pending()):
+                return
+            if not self.link.connected:
+                self.flush()                                # counts what is lost once the reader has gone
+                if not self.link.connected:
+                    return
+            fd = self.link.fileno()
+            if fd is None:
+                return
+            try:
+                select.select([], [fd], [], 0.05)
+            except (OSError, ValueError):
+                return
 
     def flush(self) -> None:
         """Hand whole frames to the link while it takes them; links buffer and count their own drops."""
+        if self.lossless:
+            up = self.link.connected
+            self._was_up |= up
+            if not up:
+                if self._was_up:                           # the reader has gone: nobody to keep them for
+                    self.dropped += len(self._queue)
+                    self._queue.clear()
+                return
         if hasattr(self.link, "flush_pending") and not self.link.flush_pending():
             return                                         # the previous frame is still going out
         while self._queue:
@@ -116,6 +151,8 @@ class FrameSender:
                 self.dropped += 1
                 break
             self.sent += 1
+            if self.lossless and hasattr(self.link, "flush_pending") and not self.link.flush_pending():
+                break                                      # the next waits until this one is out
 
     @property
     def queued(self) -> int:

@@ -52,6 +52,7 @@ ATTITUDE_AND_THRUST = 0x07          # ATTITUDE_TARGET_TYPEMASK: body rates ignor
 OFFBOARD = (6, 0)                   # PX4 custom main / sub mode
 AUTO_LOITER = (4, 3)
 MOTOR_OUTPUTS = mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+LAND_RETRY_S = 1.0                  # command_land: MAV_CMD_NAV_LAND again after this long without acceptance
 
 
 # --------------------------------------------------------------------------- plans
@@ -192,6 +193,9 @@ class OffboardControlNode:
         self.telemetry_lost = False
         self.rows: list[TrackRow] = []
         self.sent = 0
+        self.land_at_s: float | None = None      # command_land: MAV_CMD_NAV_LAND from then, until accepted
+        self._land_sent_s = -math.inf
+        self.land_result: int | None = None
 
     # ------------------------------------------------------------------ rx
     @property
@@ -208,8 +212,20 @@ class OffboardControlNode:
             for msg in self.setpoint_input.receive():
                 if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
                     self.plan.stream.on_message(msg, self.t_s)
+        if self.land_at_s is not None and self.land_result != mavlink.MAV_RESULT_ACCEPTED \
+                and self.t_s >= self.land_at_s and self.t_s - self._land_sent_s >= LAND_RETRY_S:
+            nan = math.nan
+            self.ep.send(self.ep.mav.command_long_encode(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                                         mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, nan, nan, nan, nan))
+            self._land_sent_s = self.t_s
         if self._due.due(self.t_us) and self.t_us > 0:
             self._step()
+
+    def command_land(self, at_s: float) -> None:
+        """Stop commanding and have the FCU land (MAV_CMD_NAV_LAND) from at_s, sent again every
+        LAND_RETRY_S until it accepts: the companion ends its own flight, as a GCS would."""
+        self.phase = "done"
+        self.land_at_s = at_s
 
     def _on_message(self, msg) -> None:
         kind = msg.get_type()
@@ -229,6 +245,10 @@ class OffboardControlNode:
         elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL \
                 and msg.result != mavlink.MAV_RESULT_ACCEPTED and not self._odometry and not self._fallback_requested:
             self._request_fallback()             # no ODOMETRY from this FCU
+        elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_NAV_LAND and self.land_at_s is not None:
+            self.land_result = msg.result
+            if msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                log.warning("t = %.2f s: FCU refused the landing (MAV_RESULT %d); trying again", self.t_s, msg.result)
         elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_DO_SET_MODE and self._want_mode:
             if msg.result == mavlink.MAV_RESULT_ACCEPTED:
                 self.custom_mode = (self._want_mode[0] << 16) | (self._want_mode[1] << 24)

@@ -72,6 +72,7 @@ class MissionOptions:
     build_every_s: float = 30.0
     plan_wait_s: float = 900.0        # wall time a vehicle waits for its plan at the due time
     ground: bool = True               # False: no ground station (the baseline: VO + EKF alone, hold, land)
+    processes_per_vehicle: int = 2    # 1: the vehicle in one process; 2: its sim half + FCU, and its companion
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,8 @@ def check_options(o: MissionOptions) -> None:
         raise MissionError(f"--vehicles {o.vehicles}: at least one")
     if o.vehicles > len(TAKEOFF_NED):
         raise MissionError(f"--vehicles {o.vehicles}: the firefighter area has {len(TAKEOFF_NED)} take-off pads")
+    if o.processes_per_vehicle not in (1, 2):
+        raise MissionError(f"--processes-per-vehicle {o.processes_per_vehicle}: 1 or 2")
     if o.survey not in SURVEYS:
         raise MissionError(f"--survey {o.survey}: unknown (known: {', '.join(SURVEYS)})")
     sc = o.scenario
@@ -171,168 +174,8 @@ def _vehicle_scenario(o: MissionOptions, k: int) -> Scenario:
 
 def run_vehicle(job: VehicleJob) -> dict:
     """One vehicle of the mission, in the process that calls it; returns its figures."""
-    from autopilot.telemetry import ONBOARD_RATES_HZ
-    from common.links import memory_pair
-    from common.mavlink_io import MavEndpoint
-    from common.tlog import TlogWriter
-    from companion.ground_nav import GroundNav, GroundNavConfig
-    from companion.offboard_control import OffboardConfig, OffboardControlNode, WaypointPlan
-    from companion.trajectory import Waypoints
-    from groundstation.link import GroundLinkClient, Hello
-    from tools.fly import FlyOptions, _attach_vision, _write_vision, build_controller, tracking_results, \
-        write_reference_tum
-    from tools.record import camera_info
-    from tools.sim import Simulation
-    from tools.vision_flight import navigation_results
-
-    o = job.options
-    k = job.index
-    sysid = k + 1
-    sched = schedule(o)
-    sc = _vehicle_scenario(o, k)
-    faults = [f for f in (o.scenario.faults if o.scenario else ()) if f.vehicle == sysid]
-    cuts = [(f.t_s, f.t_s + f.duration_s) for f in faults if f.kind == "ground_link_cut"]
-    stop_s = min([f.t_s for f in faults if f.kind == "companion_stop"], default=math.inf)
-    companion_stopped = False
-    out = job.out
-    out.mkdir(parents=True, exist_ok=True)
-
-    class OneVehicle(Simulation):
-        def _build_vehicle(self, i: int):
-            return super()._build_vehicle(k)
-
-    sim = OneVehicle(sc, gcs_url=o.gcs_url, out_dir=out, speed=0)
-    v = sim.vehicles[0]
-    af = sim.airframe
-    nav = _attach_vision(sim, v, FlyOptions(nav="vision", seed=o.seed))
-    cams = {c.name: c for c in sim.camera_specs}
-    name = f"mav{sysid}"
-    hello = Hello(name, sysid, Hello.camera_dict(camera_info(cams["cam0"])),
-                  tuple(Hello.camera_dict(camera_info(cams[c])) for c in ("cam1", "cam2")))
-    client = ground = None
-    if job.ground_url is not None:           # (None: the baseline without a ground station, tools.bench.mission)
-        client = GroundLinkClient(job.ground_url, hello, queue=100_000)
-        ground = GroundNav(nav, client, name, GroundNavConfig(period_s=0.0, images=True, wait_s=600.0))
-        nav.ground = ground
-    controller, rate_hz = build_controller(FlyOptions(nav="vision"), af)
-    a, b = memory_pair("companion")
-    tlog = TlogWriter(out / "companion.tlog")
-    v.fcu.add_link(MavEndpoint(b, sysid=sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
-    node = OffboardControlNode(MavEndpoint(a, sysid=sysid, compid=191, tlog=tlog, clock_us=sim.clock_us), sysid,
-                               controller, exploration_plan(sched.paths[k], o.climb_mps, o.explore_speed_mps), thrust_max_total_n=af.thrust_max_total_n,
-                               n_rotors=len(af.rotors),
-                               cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=EXPLORE_START_S, hand_back=False))
-    if client is not None and not client.wait_connected(30.0):
-        log.warning("%s: no ground station at %s: flying on", name, job.ground_url)
-    step_us = 1_000_000 // sc.hil_rate_hz
-    plan = None
-    plan_started_s = None
-    plan_missing = False
-    land_s = None
-    flown = False
-    limit_s = sched.plan_due_s + 600.0
-    events = []
-    t0 = time.monotonic()
-    try:
-        while True:
-            t_s = sim.t_us * 1e-6
-            if client is not None:
-                client.set_time(sim.t_us * 1000)
-            flown |= not v.fcu.commander.landed
-            if flown and not v.bridge.armed:
-                break
-            if t_s >= limit_s:
-                events.append((t_s, "mission time limit"))
-                break
-            if plan is None:
-                got = client.plans() if client is not None else []
-                if got:
-                    plan = got[-1]
-                    events.append((t_s, f"plan {plan.id} received"))
-                elif t_s >= sched.plan_due_s and not plan_missing:
-                    w0 = time.monotonic()
-                    while not got and client is not None and client.connected and time.monotonic() - w0 < o.plan_wait_s:
-                        time.sleep(0.01)
-                        got = client.plans()
-                    if got:
-                        plan = got[-1]
-                        events.append((t_s, f"plan {plan.id} received (waited {time.monotonic() - w0:.1f} s)"))
-                    else:
-                        plan_missing = True
-                        land_s = t_s + o.hold_s
-                        events.append((t_s, "no plan from the ground station: holding, then landing"))
-                        log.warning("%s: no plan from the ground station by %.0f s: holding, landing at %.0f s",
-                                    name, t_s, land_s)
-            if plan is not None and plan_started_s is None and t_s >= plan.due_ns * 1e-9:
-                path = np.asarray(plan.waypoints_ned_m, float)
-                if not ground.rebased:
-                    events.append((t_s, "not in the map frame: cannot fly the plan"))
-                    land_s = t_s + o.hold_s
-                    plan_started_s = t_s
-                else:
-                    yaw = np.full(len(path), np.nan)
-                    yaw[-1] = plan.yaw_rad
-                    if node.replan(WaypointPlan(Waypoints(path, yaw, plan.speed_mps, plan.climb_mps))):
-                        plan_started_s = t_s
-                        events.append((t_s, f"flying plan {plan.id}"))
-                        land_s = plan.land_ns * 1e-9 if plan.land_ns >= 0 else None
-            down = any(a <= t_s < b for a, b in cuts)
-            if ground is not None and down != ground.link_down:
-                ground.link_down = down
-                events.append((t_s, "ground link cut" if down else "ground link back"))
-            if t_s >= stop_s and not companion_stopped:
-                # the companion gone: no vision, no setpoints (its FCU's failsafes land the vehicle)
-                companion_stopped = True
-                nav.stop()
-                node.phase = "done"
-                if client is not None:
-                    client.close()
-                v.bridge.cameras = None
-                events.append((t_s, "companion stopped"))
-            if land_s is not None and t_s >= land_s and node.phase != "done":
-                node.phase = "done"
-                v.pilot.plan.append(PlanStep(t_s + 0.5, "land"))
-                events.append((t_s, "landing"))
-            sim.run((sim.t_us + step_us) * 1e-6)
-            if not companion_stopped:
-                nav.spin()
-                node.spin()
-    finally:
-        wall_s = time.monotonic() - t0
-        sim.wall_s = wall_s
-        if client is not None and not companion_stopped:
-            client.close()
-        truth = v.record.truth_array()
-        results = tracking_results(node, controller, truth)
-        results |= {"wall_time_s": wall_s, "vehicle": name, "events": [(round(t, 3), e) for t, e in events],
-                    "navigation": navigation_results(nav, truth), "vision_node": nav.summary(),
-                    "ground": ground.summary() if ground is not None else None, "plan_received": plan is not None,
-                    "plan_started_s": plan_started_s, "explore_planned_s": sched.explore_s[k]}
-        offset = np.asarray(v.offset_ned_m, float)
-        results["pad_offset_ned_m"] = offset.tolist()
-        if plan is not None:
-            results["plan"] = {"id": plan.id, "due_s": plan.due_ns * 1e-9, "land_s": plan.land_ns * 1e-9,
-                               "goal_map_ned_m": np.asarray(plan.waypoints_ned_m)[-1].tolist()}
-            if land_s is not None:
-                # the estimate (map frame) and the truth (world frame) at the landing command
-                rows = ground.map_rows()
-                if len(rows):
-                    i = int(np.searchsorted(rows[:, 0], land_s) - 1)
-                    results["plan"]["estimate_at_land_map_ned_m"] = rows[max(i, 0), 1:4].tolist()
-                if len(truth):
-                    j = int(np.searchsorted(truth[:, 0], land_s) - 1)
-                    results["plan"]["truth_at_land_world_ned_m"] = (truth[max(j, 0), 1:4] + offset).tolist()
-                    results["plan"]["land_command_s"] = land_s
-        summary = sim.finish({"mission": results})
-        tlog.close()
-        write_reference_tum(out / "reference.tum", node)
-        _write_vision(out, nav, truth, results)
-        _write_mission_frames(out, nav, ground, truth, offset)
-    results["sim_time_s"] = summary["sim_time_s"]
-    results["landed"] = not summary["vehicles"][0]["armed_at_end"]
-    results["real_time_factor"] = summary["sim_time_s"] / wall_s if wall_s > 0 else math.inf
-    (out / "vehicle.json").write_text(json.dumps(_jsonable(results), indent=1) + "\n")
-    return results
+    from tools.mission_vehicle import run_together
+    return run_together(job)
 
 
 def _write_mission_frames(out: Path, nav, ground, truth: np.ndarray, offset: np.ndarray) -> None:
@@ -466,31 +309,62 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
     def start(part: str, extra: list[str]) -> subprocess.Popen:
         logs[part] = open(out / "logs" / f"{part.replace(':', '')}.log", "w")
         cmd = pre(part) + base + ["--only", part] + extra
-        return subprocess.Popen(cmd, stdout=subprocess.PIPE if part == "ground" else logs[part], stderr=logs[part],
+        piped = part == "ground" or part.endswith(":sim")
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE if piped else logs[part], stderr=logs[part],
                                 text=True, cwd=Path(__file__).resolve().parent.parent)
 
-    failures: dict[str, str] = {}
-    url = None
-    try:
-        if o.ground:
-            g = procs["ground"] = start("ground", ["--ground", listen or o.ground_listen])
-            line = g.stdout.readline()                # "ground station: listening on tcp:HOST:PORT ..."
-            if "listening on " not in line:
-                g.wait(timeout=30)
-                raise MissionError(f"the ground station did not start: {_last_line(out / 'logs' / 'ground.log')}")
-            url = line.split("listening on ", 1)[1].split()[0]
-        for k in range(o.vehicles):
-            procs[f"vehicle:{k + 1}"] = start(f"vehicle:{k + 1}", ["--ground", url] if url else [])
-        t_end = time.monotonic() + timeout_s
-        for k in range(o.vehicles):
-            p = procs[f"vehicle:{k + 1}"]
+    def first_line(part: str, marker: str) -> str:
+        """The part's first line (its URLs), the rest of its output to its log as it ends."""
+        p = procs[part]
+        line = p.stdout.readline()
+        if marker not in line:
             try:
-                code = p.wait(timeout=max(1.0, t_end - time.monotonic()))
+                p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
-                code = "killed after the time limit"
-            if code != 0 and not (out / f"mav{k + 1}" / "vehicle.json").is_file():
-                failures[f"mav{k + 1}"] = f"exit {code}: {_last_line(out / 'logs' / f'vehicle{k + 1}.log')}"
+            log_name = part.replace(":", "")
+            raise MissionError(f"{part} did not start: {_last_line(out / 'logs' / f'{log_name}.log')}")
+        first[part] = line
+        return line.split(marker, 1)[1].split()
+
+    failures: dict[str, str] = {}
+    first: dict[str, str] = {}
+    url = None
+    split = o.processes_per_vehicle == 2
+    try:
+        if o.ground:
+            procs["ground"] = start("ground", ["--ground", listen or o.ground_listen])
+            url = first_line("ground", "listening on ")[0]     # "ground station: listening on tcp:HOST:PORT ..."
+        ground_arg = ["--ground", url] if url else []
+        for k in range(o.vehicles):
+            if not split:
+                procs[f"vehicle:{k + 1}"] = start(f"vehicle:{k + 1}", ground_arg)
+                continue
+            procs[f"vehicle:{k + 1}:sim"] = start(f"vehicle:{k + 1}:sim", ground_arg)
+        for k in range(o.vehicles if split else 0):
+            urls = first_line(f"vehicle:{k + 1}:sim", "companion links on ")
+            procs[f"vehicle:{k + 1}:companion"] = start(f"vehicle:{k + 1}:companion",
+                                                        ground_arg + ["--companion", ",".join(urls)])
+        t_end = time.monotonic() + timeout_s
+        for k in range(o.vehicles):
+            parts = [f"vehicle:{k + 1}:sim", f"vehicle:{k + 1}:companion"] if split else [f"vehicle:{k + 1}"]
+            codes = []
+            for part in parts:
+                p = procs[part]
+                try:
+                    codes.append(p.wait(timeout=max(1.0, t_end - time.monotonic())))
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    codes.append("killed after the time limit")
+            if not (out / f"mav{k + 1}" / "vehicle.json").is_file():
+                bad = [(part, c) for part, c in zip(parts, codes) if c != 0] or list(zip(parts, codes))
+                part, code = bad[0]
+                log_name = part.replace(":", "")
+                failures[f"mav{k + 1}"] = f"{part} exit {code}: {_last_line(out / 'logs' / f'{log_name}.log')}"
+        for part, p in procs.items():
+            if part == "ground" or p.stdout is None:
+                continue
+            logs[part].write(first.get(part, "") + p.stdout.read())
         if "ground" in procs:
             g = procs["ground"]
             try:
@@ -502,7 +376,7 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
                 except subprocess.TimeoutExpired:
                     g.kill()
             rest = g.stdout.read()
-            logs["ground"].write(line + rest)
+            logs["ground"].write(first.get("ground", "") + rest)
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -670,11 +544,17 @@ def register(sub) -> None:
                         "whole firefighter area, about five minutes each")
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550", help="each vehicle's GCS link ('none': no GCS link)")
     p.add_argument("--ground", default="tcpin:127.0.0.1:0", help="the ground station's listening URL")
+    p.add_argument("--processes-per-vehicle", type=int, default=2,
+                   help="2 (default): each vehicle's simulator half + FCU in one process and its companion in "
+                        "another, in lockstep over TCP; 1: both in one process")
+    p.add_argument("--companion", help="with --only vehicle:K:companion: the three URLs the sim part printed "
+                   "(vision, control, frames), comma-separated")
     p.add_argument("--out", required=True)
     p.add_argument("--options", help="the mission's options as JSON (what `sfly mission` writes to DIR/mission.json; "
                    "for the parts on other hosts)")
     p.add_argument("--only", help="one part, for processes on other hosts (the same options everywhere): "
                    "'ground' (listens on --ground), 'vehicle:K' (connects to --ground tcp:HOST:PORT), "
+                   "'vehicle:K:sim' and 'vehicle:K:companion' (its two processes), "
                    "'summary' (summary.json, report.html, mission.rrd of a folder the parts wrote)")
     p.set_defaults(func=cmd_mission)
 
@@ -683,7 +563,8 @@ def cmd_mission(args) -> int:
     from common.config import load_scenario
     sc = load_scenario(args.scenario) if args.scenario else None
     o = MissionOptions(vehicles=args.vehicles, seed=args.seed, scenario=sc, survey=args.survey,
-                       gcs_url=None if args.gcs in ("", "none") else args.gcs, ground_listen=args.ground)
+                       gcs_url=None if args.gcs in ("", "none") else args.gcs, ground_listen=args.ground,
+                       processes_per_vehicle=args.processes_per_vehicle)
     if args.options:
         try:
             o = options_from_dict(json.loads(Path(args.options).read_text()), args.options)
@@ -692,13 +573,13 @@ def cmd_mission(args) -> int:
         o = dataclasses.replace(o, ground_listen=args.ground if args.only == "ground" else o.ground_listen)
     out = Path(args.out)
     if args.only:
-        return run_part(args.only, out, o, args.ground)
+        return run_part(args.only, out, o, args.ground, companion=args.companion)
     s = run_mission(out, o)
     print(summary_line(s) + f": {args.out}")
     return 0 if not s.get("failures") and s.get("all_at_cao_poses") else 1
 
 
-def run_part(part: str, out: Path, o: MissionOptions, ground_url: str) -> int:
+def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, companion: str | None = None) -> int:
     """One part of a mission (`--only`)."""
     from groundstation.link import parse_url
     if part == "ground":
@@ -708,10 +589,14 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str) -> int:
               f"{len(s['builds'])} builds: {out / 'map'}")
         return 0
     if part.startswith("vehicle:"):
+        bits = part.split(":")
+        role = bits[2] if len(bits) == 3 else None
         try:
-            k = int(part.split(":", 1)[1])
+            k = int(bits[1])
         except ValueError:
-            raise MissionError(f"--only {part}: expected vehicle:K with K a number") from None
+            raise MissionError(f"--only {part}: expected vehicle:K[:sim|:companion] with K a number") from None
+        if len(bits) > 3 or role not in (None, "sim", "companion"):
+            raise MissionError(f"--only {part}: expected vehicle:K, vehicle:K:sim or vehicle:K:companion")
         if not 1 <= k <= o.vehicles:
             raise MissionError(f"--only {part}: the mission has vehicles 1..{o.vehicles}")
         if not o.ground:
@@ -719,13 +604,31 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str) -> int:
         else:
             parse_url(ground_url, listen=False)
         check_options(dataclasses.replace(o, ground_listen="tcpin:127.0.0.1:0"))
-        if (out / f"mav{k}").exists():
+        if role == "companion":
+            urls = tuple((companion or "").split(","))
+            if len(urls) != 3:
+                raise MissionError(f"--only {part}: --companion needs the sim part's three URLs (vision,control,frames)")
+            for u in urls:
+                parse_url(u, listen=False)
+        elif (out / f"mav{k}").exists():
             raise MissionError(f"{out / f'mav{k}'} exists: choose another --out or remove it")
         import cv2
-        from bridge.camera import set_render_threads
         cv2.setNumThreads(1)          # the vehicles' processes share the cores: no pools contending
+        job = VehicleJob(k - 1, out / f"mav{k}", o, ground_url)
+        if role == "companion":
+            from tools.mission_vehicle import run_companion
+            r = run_companion(job, urls)
+            print(f"mav{k} companion: {r['sim_time_s']:.0f} s: {out / f'mav{k}'}")
+            return 0
+        from bridge.camera import set_render_threads
         set_render_threads(max(1, (os.cpu_count() or 1) // o.vehicles))
-        r = run_vehicle(VehicleJob(k - 1, out / f"mav{k}", o, ground_url))
+        if role == "sim":
+            from tools.mission_vehicle import run_sim
+            sm = run_sim(job, announce=lambda line: print(line, flush=True))
+            landed = not sm["vehicles"][0]["armed_at_end"]
+            print(f"mav{k} sim: {sm['sim_time_s']:.0f} s, {'landed' if landed else 'NOT landed'}: {out / f'mav{k}'}")
+            return 0 if landed else 1
+        r = run_vehicle(job)
         print(f"mav{k}: {r['sim_time_s']:.0f} s, {'landed' if r['landed'] else 'NOT landed'}: {out / f'mav{k}'}")
         return 0 if r["landed"] else 1
     if part == "summary":

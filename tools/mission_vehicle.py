@@ -1,0 +1,479 @@
+"""One vehicle of `sfly mission`, in one process or in two.
+
+A vehicle is its simulator half and FCU (`SimPart`: tools.sim.Simulation with the vehicle at its
+pad, the scripted pilot that arms it and takes off, its GCS link) and its companion computer
+(`CompanionPart`: the vision node, the offboard control node, the ground link and the mission's
+own logic: the PLAN from the ground station, the link cuts and the landing). They are joined by
+two MAVLink links (the vision node's and the control node's) and the cameras' frames:
+
+- one process (`run_together`): memory links and the in-process frame queue; after every HIL
+  exchange the companion's nodes run.
+- two processes (`run_sim` and `run_companion`, `sfly mission --only vehicle:K:sim` and
+  `vehicle:K:companion`): TCP links the sim part listens on and the companion connects to, and
+  the bridge's frame link. common.lockstep keeps the companion's nodes on the same exchanges as in
+  one process, so a seed flies the same mission either way.
+
+Either way the companion decides its own landing (MAV_CMD_NAV_LAND on its link), and the sim
+part ends the run when the vehicle has flown and is disarmed, or at the mission's time limit.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _mission():
+    import tools.mission as m
+    return m
+
+
+class SimPart:
+    """The simulator half and the FCU of mission vehicle `job.index`."""
+
+    def __init__(self, job, *, split: bool = False):
+        from autopilot.telemetry import ONBOARD_RATES_HZ
+        from common.links import memory_pair, open_link
+        from common.mavlink_io import MavEndpoint
+        from tools.sim import Simulation
+        m = _mission()
+        o, k = job.options, job.index
+        self.job = job
+        self.sysid = k + 1
+        self.sched = m.schedule(o)
+        self.sc = m._vehicle_scenario(o, k)
+        self.limit_s = self.sched.plan_due_s + 600.0
+        self.split = split
+        job.out.mkdir(parents=True, exist_ok=True)
+
+        class OneVehicle(Simulation):
+            def _build_vehicle(self, i: int):
+                return super()._build_vehicle(k)
+
+        self.sim = sim = OneVehicle(self.sc, gcs_url=o.gcs_url, out_dir=job.out, speed=0)
+        self.v = v = sim.vehicles[0]
+        self.step_us = 1_000_000 // self.sc.hil_rate_hz
+        self.flown = False
+        self.companion_stopped = False          # one process: the companion's stop fault
+        self.frame_sender = None
+        if not split:
+            a, b = memory_pair("vision")
+            v.fcu.add_link(MavEndpoint(b, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
+            c, d = memory_pair("companion")
+            v.fcu.add_link(MavEndpoint(d, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
+            self.companion_links = (a, c)
+            self.urls = None
+            return
+        from bridge.camera_rig import frame_link_sink
+        from common.framelink import FrameSender
+        links = [open_link("tcpin:127.0.0.1:0") for _ in range(3)]
+        for link, name in zip(links[:2], ("vision node", "control node")):
+            v.fcu.add_link(MavEndpoint(link, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True,
+                           lockstep=True, name=f"companion {name}")
+        self.frame_sender = FrameSender(links[2], lossless=True)
+        v.cameras.add_sink(frame_link_sink(self.frame_sender, v.cameras))
+        self.listen_links = links
+        self.urls = tuple(f"tcp:127.0.0.1:{link.local_address[1]}" for link in links)
+
+    @property
+    def t_us(self) -> int:
+        return self.sim.t_us
+
+    def wait_companion(self, timeout_s: float = 120.0) -> None:
+        """Split: hold the start until the companion is on all three links (what the FCU sends at
+        the first exchange must reach it, as in one process)."""
+        t_end = time.monotonic() + timeout_s
+        while not all(link.connected for link in self.listen_links):
+            if time.monotonic() > t_end:
+                raise _mission().MissionError(f"mav{self.sysid}: no companion on {' '.join(self.urls)} "
+                                              f"after {timeout_s:.0f} s")
+            time.sleep(0.005)
+
+    def done(self) -> bool:
+        """Before an exchange: whether the run is over (flown and disarmed, or the time limit)."""
+        v = self.v
+        self.flown |= not v.fcu.commander.landed
+        if self.flown and not v.bridge.armed:
+            return True
+        return self.t_us * 1e-6 >= self.limit_s
+
+    def tick(self) -> None:
+        """One HIL exchange."""
+        sim = self.sim
+        sim.run((sim.t_us + self.step_us) * 1e-6)
+        v = self.v
+        if v.bridge.cameras is not None and (self.companion_stopped or self._companion_gone()):
+            v.bridge.cameras = None                 # the camera went with the companion: nothing more to render
+
+    def _companion_gone(self) -> bool:
+        gates = self.v.fcu.gates
+        return bool(gates) and all(not g.live for g in gates.values())
+
+    def close_links(self) -> None:
+        if self.split:
+            for link in self.listen_links:
+                link.close()
+
+    def finish(self, extra: dict | None = None) -> dict:
+        summary = self.sim.finish(extra)
+        if self.split:
+            summary["companion_links"] = {name: g.stats() for name, g in
+                                          zip(("vision", "control"), self.v.fcu.gates.values())}
+            if self.frame_sender is not None:
+                summary["frame_link"] = {"sent": self.frame_sender.sent, "dropped": self.frame_sender.dropped}
+        return summary
+
+
+class CompanionPart:
+    """The companion computer of mission vehicle `job.index`: its nodes on (vision, control)
+    endpoints and a frame source."""
+
+    def __init__(self, job, vision_ep, control_ep, frames, clock_us, *, split: bool = False):
+        import airframes
+        from common.tlog import TlogWriter
+        from companion.ground_nav import GroundNav, GroundNavConfig
+        from companion.offboard_control import OffboardConfig, OffboardControlNode
+        from companion.vision_nav import VisionNavConfig, VisionNavNode
+        from groundstation.link import GroundLinkClient, Hello
+        from tools.fly import FlyOptions, build_controller
+        from tools.record import camera_info
+        from tools.sim import scenario_cameras
+        m = _mission()
+        o, k = job.options, job.index
+        self.job, self.o = job, o
+        self.split = split
+        self.sysid = sysid = k + 1
+        self.name = name = f"mav{sysid}"
+        self.sched = sched = m.schedule(o)
+        sc = m._vehicle_scenario(o, k)
+        af = self.airframe = airframes.load(sc.airframe, sc.jsbsim_model)
+        self.camera_specs = scenario_cameras(sc, af)
+        cams = {c.name: c for c in self.camera_specs}
+        self.step_us = 1_000_000 // sc.hil_rate_hz
+        faults = [f for f in (o.scenario.faults if o.scenario else ()) if f.vehicle == sysid]
+        self.cuts = [(f.t_s, f.t_s + f.duration_s) for f in faults if f.kind == "ground_link_cut"]
+        self.stop_s = min([f.t_s for f in faults if f.kind == "companion_stop"], default=math.inf)
+        self.stopped = False
+        self.limit_s = sched.plan_due_s + 600.0
+        self.nav = nav = VisionNavNode(vision_ep, sysid, frames, cams["cam0"], gear_height_m=af.gear_height_m,
+                                       cfg=VisionNavConfig())
+        hello = Hello(name, sysid, Hello.camera_dict(camera_info(cams["cam0"])),
+                      tuple(Hello.camera_dict(camera_info(cams[c])) for c in ("cam1", "cam2")))
+        self.client = self.ground = None
+        if job.ground_url is not None:           # (None: the baseline without a ground station)
+            self.client = GroundLinkClient(job.ground_url, hello, queue=100_000)
+            self.ground = GroundNav(nav, self.client, name, GroundNavConfig(period_s=0.0, images=True, wait_s=600.0))
+            nav.ground = self.ground
+        self.controller, rate_hz = build_controller(FlyOptions(nav="vision"), af)
+        self.tlog = TlogWriter(job.out / "companion.tlog")
+        inner = getattr(control_ep, "ep", control_ep)       # (a lockstep end wraps its endpoint)
+        inner.tlog, inner.clock_us = self.tlog, clock_us
+        self.node = OffboardControlNode(control_ep, sysid, self.controller,
+                                        m.exploration_plan(sched.paths[k], o.climb_mps, o.explore_speed_mps),
+                                        thrust_max_total_n=af.thrust_max_total_n, n_rotors=len(af.rotors),
+                                        cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=m.EXPLORE_START_S,
+                                                           hand_back=False))
+        self.plan = None
+        self.plan_started_s = None
+        self.plan_missing = False
+        self.land_s = None
+        self.events: list = []
+        self.t0 = time.monotonic()
+
+    def connect(self) -> None:
+        if self.client is not None and not self.client.wait_connected(30.0):
+            log.warning("%s: no ground station at %s: flying on", self.name, self.job.ground_url)
+
+    # ------------------------------------------------------------------ before each exchange
+    def pre(self, t_us: int) -> None:
+        """The mission's logic before the exchange of time t_us."""
+        o, sched, node, ground, client = self.o, self.sched, self.node, self.ground, self.client
+        t_s = t_us * 1e-6
+        events = self.events
+        if client is not None and not self.stopped:
+            client.set_time(t_us * 1000)
+        if t_s >= self.limit_s:
+            if not events or events[-1][1] != "mission time limit":
+                events.append((t_s, "mission time limit"))
+            return
+        if self.stopped:
+            return
+        if self.plan is None:
+            got = client.plans() if client is not None else []
+            if got:
+                self.plan = got[-1]
+                events.append((t_s, f"plan {self.plan.id} received"))
+            elif t_s >= sched.plan_due_s and not self.plan_missing:
+                w0 = time.monotonic()
+                while not got and client is not None and client.connected and time.monotonic() - w0 < o.plan_wait_s:
+                    time.sleep(0.01)
+                    got = client.plans()
+                if got:
+                    self.plan = got[-1]
+                    events.append((t_s, f"plan {self.plan.id} received (waited {time.monotonic() - w0:.1f} s)"))
+                else:
+                    self.plan_missing = True
+                    self.land_s = t_s + o.hold_s
+                    events.append((t_s, "no plan from the ground station: holding, then landing"))
+                    log.warning("%s: no plan from the ground station by %.0f s: holding, landing at %.0f s",
+                                self.name, t_s, self.land_s)
+        plan = self.plan
+        if plan is not None and self.plan_started_s is None and t_s >= plan.due_ns * 1e-9:
+            from companion.offboard_control import WaypointPlan
+            from companion.trajectory import Waypoints
+            path = np.asarray(plan.waypoints_ned_m, float)
+            if not ground.rebased:
+                events.append((t_s, "not in the map frame: cannot fly the plan"))
+                self.land_s = t_s + o.hold_s
+                self.plan_started_s = t_s
+            else:
+                yaw = np.full(len(path), np.nan)
+                yaw[-1] = plan.yaw_rad
+                if node.replan(WaypointPlan(Waypoints(path, yaw, plan.speed_mps, plan.climb_mps))):
+                    self.plan_started_s = t_s
+                    events.append((t_s, f"flying plan {plan.id}"))
+                    self.land_s = plan.land_ns * 1e-9 if plan.land_ns >= 0 else None
+        down = any(a <= t_s < b for a, b in self.cuts)
+        if ground is not None and down != ground.link_down:
+            ground.link_down = down
+            events.append((t_s, "ground link cut" if down else "ground link back"))
+        if t_s >= self.stop_s:
+            self._stop(t_s)
+            return
+        if self.land_s is not None and t_s >= self.land_s and node.land_at_s is None:
+            node.command_land(t_s + 0.5)
+            events.append((t_s, "landing"))
+
+    def _stop(self, t_s: float) -> None:
+        """The companion_stop fault: no vision, no setpoints (the FCU's failsafes land the vehicle).
+        In its own process it is killed (SIGKILL) once what it has is on disk."""
+        self.stopped = True
+        self.events.append((t_s, "companion stopped"))
+        self.nav.stop()
+        self.node.phase = "done"
+        if self.client is not None:
+            self.client.close()
+        if self.split:
+            self.write_partial()
+            log.warning("%s: companion killed at t = %.3f s (scenario fault)", self.name, t_s)
+            logging.shutdown()
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def spin(self) -> None:
+        """After each exchange."""
+        if not self.stopped:
+            self.nav.spin()
+            self.node.spin()
+
+    # ------------------------------------------------------------------ results
+    def figures(self, truth: np.ndarray) -> dict:
+        from tools.fly import tracking_results
+        from tools.vision_flight import navigation_results
+        wall_s = time.monotonic() - self.t0
+        if self.client is not None and not self.stopped:
+            self.client.close()
+        nav, ground, plan = self.nav, self.ground, self.plan
+        results = tracking_results(self.node, self.controller, truth)
+        results |= {"wall_time_s": wall_s, "vehicle": self.name,
+                    "events": [(round(t, 3), e) for t, e in self.events],
+                    "navigation": navigation_results(nav, truth), "vision_node": nav.summary(),
+                    "ground": ground.summary() if ground is not None else None, "plan_received": plan is not None,
+                    "plan_started_s": self.plan_started_s, "explore_planned_s": self.sched.explore_s[self.job.index]}
+        offset = np.asarray(self.pad_offset(), float)
+        results["pad_offset_ned_m"] = offset.tolist()
+        if plan is not None:
+            results["plan"] = {"id": plan.id, "due_s": plan.due_ns * 1e-9, "land_s": plan.land_ns * 1e-9,
+                               "goal_map_ned_m": np.asarray(plan.waypoints_ned_m)[-1].tolist()}
+            land_s = self.land_s
+            if land_s is not None:
+                # the estimate (map frame) and the truth (world frame) at the landing command
+                rows = ground.map_rows()
+                if len(rows):
+                    i = int(np.searchsorted(rows[:, 0], land_s) - 1)
+                    results["plan"]["estimate_at_land_map_ned_m"] = rows[max(i, 0), 1:4].tolist()
+                if len(truth):
+                    j = int(np.searchsorted(truth[:, 0], land_s) - 1)
+                    results["plan"]["truth_at_land_world_ned_m"] = (truth[max(j, 0), 1:4] + offset).tolist()
+                    results["plan"]["land_command_s"] = land_s
+        return results
+
+    def pad_offset(self) -> tuple[float, float, float]:
+        sc = _mission()._vehicle_scenario(self.o, self.job.index)
+        return (0.0, sc.spacing_m * self.job.index, 0.0)
+
+    def write(self, truth: np.ndarray, results: dict) -> None:
+        from tools.fly import _write_vision, write_reference_tum
+        out = self.job.out
+        self.tlog.close()
+        write_reference_tum(out / "reference.tum", self.node)
+        _write_vision(out, self.nav, truth, results)
+        _mission()._write_mission_frames(out, self.nav, self.ground, truth, np.asarray(self.pad_offset(), float))
+
+    def write_partial(self) -> None:
+        """What a companion about to be killed leaves: its estimates and events (companion.json)."""
+        from tools.recorder import write_tum
+        from tools.vision_flight import write_estimate_tum
+        out = self.job.out
+        self.tlog.close()
+        write_estimate_tum(out / "estimate_local.tum", self.nav)
+        rows = self.ground.map_rows() if self.ground is not None and self.ground.T_map_local is not None \
+            else np.zeros((0, 8))
+        write_tum(out / "estimate.tum", rows, "the ground station's map frame (NED)")
+        m = _mission()
+        d = {"vehicle": self.name, "events": [(round(t, 3), e) for t, e in self.events],
+             "ground": self.ground.summary() if self.ground is not None else None,
+             "vision_node": self.nav.summary(), "plan_received": self.plan is not None,
+             "plan_started_s": self.plan_started_s}
+        (out / "companion.json").write_text(json.dumps(m._jsonable(d), indent=1) + "\n")
+
+
+def _finish_results(results: dict, summary: dict, out: Path) -> dict:
+    results["sim_time_s"] = summary["sim_time_s"]
+    results["landed"] = not summary["vehicles"][0]["armed_at_end"]
+    w = results.get("wall_time_s") or 0.0
+    results["real_time_factor"] = summary["sim_time_s"] / w if w > 0 else math.inf
+    (out / "vehicle.json").write_text(json.dumps(_mission()._jsonable(results), indent=1) + "\n")
+    return results
+
+
+# --------------------------------------------------------------------------- one process
+
+def run_together(job) -> dict:
+    """The vehicle in the calling process; its figures (vehicle.json)."""
+    from common.mavlink_io import MavEndpoint
+    from companion.camera import SimulatorSource
+    from pymavlink.dialects.v20 import development as mavlink
+    sp = SimPart(job)
+    a, c = sp.companion_links
+    vision_ep = MavEndpoint(a, sysid=sp.sysid, compid=mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    control_ep = MavEndpoint(c, sysid=sp.sysid, compid=191)
+    cp = CompanionPart(job, vision_ep, control_ep, SimulatorSource(queue=sp.v.frames), sp.sim.clock_us)
+    cp.connect()
+    t0 = time.monotonic()
+    try:
+        while True:
+            cp.pre(sp.t_us)
+            if sp.done():
+                break
+            sp.companion_stopped = cp.stopped
+            sp.tick()
+            cp.spin()
+    finally:
+        sp.sim.wall_s = time.monotonic() - t0
+        truth = sp.v.record.truth_array()
+        results = cp.figures(truth)
+        summary = sp.finish({"mission": results})
+        cp.write(truth, results)
+    return _finish_results(results, summary, job.out)
+
+
+# --------------------------------------------------------------------------- two processes
+
+def run_sim(job, announce=print) -> dict:
+    """`--only vehicle:K:sim`: the simulator half and the FCU; `announce` gets the line with the
+    three URLs the companion connects to. Writes sim.json last; returns its summary."""
+    sp = SimPart(job, split=True)
+    announce(f"vehicle {sp.sysid}: companion links on {' '.join(sp.urls)}")
+    sp.wait_companion()
+    t0 = time.monotonic()
+    try:
+        while not sp.done():
+            sp.tick()
+    finally:
+        sp.sim.wall_s = time.monotonic() - t0
+        sp.close_links()
+        summary = sp.finish()
+        truth = sp.v.record.truth_array()
+        m = _mission()
+        summary["companion_lost"] = sp._companion_gone()
+        (job.out / "sim.json").write_text(json.dumps(m._jsonable(summary), indent=1) + "\n")
+        comp = job.out / "companion.json"
+        if comp.is_file():                   # the companion was killed: the vehicle's figures are what is left
+            r = json.loads(comp.read_text())
+            r["wall_time_s"] = sp.sim.wall_s
+            r["pad_offset_ned_m"] = [0.0, sp.sc.spacing_m * job.index, 0.0]
+            _write_truth(job.out, truth, np.asarray(r["pad_offset_ned_m"]))
+            _finish_results(r, summary, job.out)
+    return summary
+
+
+def _write_truth(out: Path, truth: np.ndarray, offset: np.ndarray) -> None:
+    from tools.recorder import write_tum
+    if len(truth):
+        write_tum(out / "groundtruth_local.tum", truth)
+        w = truth.copy()
+        w[:, 1:4] += offset
+        write_tum(out / "groundtruth.tum", w, "world frame: vehicle 1's local NED")
+
+
+def run_companion(job, urls: tuple[str, str, str], sim_wait_s: float = 300.0) -> dict:
+    """`--only vehicle:K:companion`: the companion on the sim part's three links (vision, control,
+    frames). After the run it waits for the sim part's sim.json and writes vehicle.json."""
+    from common.framelink import FrameReceiver
+    from common.links import open_link
+    from common.lockstep import CompanionEnd, CompanionSync, LockstepFrames
+    from common.mavlink_io import MavEndpoint
+    from pymavlink.dialects.v20 import development as mavlink
+    from tools.recorder import read_tum
+    m = _mission()
+    sysid = job.index + 1
+    links = [open_link(u) for u in urls]
+    epoch_us = int(time.time() * 1e6)
+    clock = {"t_us": 0}
+    clock_us = lambda: epoch_us + clock["t_us"]
+    vision = CompanionEnd(MavEndpoint(links[0], sysid=sysid, compid=mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY))
+    control = CompanionEnd(MavEndpoint(links[1], sysid=sysid, compid=191))
+    import airframes
+    from tools.sim import scenario_cameras
+    sc = m._vehicle_scenario(job.options, job.index)
+    specs = scenario_cameras(sc, airframes.load(sc.airframe, sc.jsbsim_model))
+    frames = LockstepFrames(FrameReceiver(links[2]), specs)
+    sync = CompanionSync([vision, control], frames)
+    cp = CompanionPart(job, vision, control, frames, clock_us, split=True)
+    cp.connect()
+    t_end = time.monotonic() + 60.0
+    while not all(link.connected for link in links):
+        if time.monotonic() > t_end:
+            raise m.MissionError(f"mav{sysid}: the sim part is not on {' '.join(urls)}")
+        time.sleep(0.01)
+    cp.pre(0)
+    sync.hello()
+    try:
+        while True:
+            t_ns = sync.advance()
+            if t_ns is None:
+                break                          # the sim part ended the run
+            clock["t_us"] = t_ns // 1000
+            cp.spin()
+            t_next = t_ns // 1000 + cp.step_us
+            clock["t_us"] = t_next
+            cp.pre(t_next)
+            sync.ready()
+    finally:
+        for link in links:
+            link.close()
+    sim_json = job.out / "sim.json"
+    t_end = time.monotonic() + sim_wait_s
+    while not sim_json.is_file() and time.monotonic() < t_end:
+        time.sleep(0.1)
+    if not sim_json.is_file():
+        raise m.MissionError(f"mav{sysid}: the sim part left no {sim_json} within {sim_wait_s:.0f} s")
+    summary = json.loads(sim_json.read_text())
+    truth = read_tum(job.out / "groundtruth.tum")
+    results = cp.figures(truth)
+    results["lockstep_wait_s"] = round(sync.waits_s, 1)
+    cp.write(truth, results)
+    cfg = job.out / "config.json"
+    if cfg.is_file():
+        d = json.loads(cfg.read_text())
+        d["mission"] = m._jsonable(results)
+        cfg.write_text(json.dumps(d, indent=2, default=str) + "\n")
+    return _finish_results(results, summary, job.out)

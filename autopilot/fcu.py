@@ -152,6 +152,7 @@ class Fcu:
             self.services.insert(0, self.signing)
         self.links: list[MavEndpoint] = []
         self.gates: dict = {}             # id(endpoint) -> common.lockstep.FcuGate, the lockstep links
+        self._exchange_only: set[int] = set()
         self.streams: list[LinkStreams] = []
         self._gcs_streams: list[LinkStreams] = []
         for ep in links:
@@ -178,17 +179,22 @@ class Fcu:
         self._sim_silent_reported = False
         self._greeted_sim_wall = -math.inf          # when the simulator was last greeted (wall clock)
         self.hil_sensor_count = 0
+        self.armed_sent = False          # the armed flag of the last HIL_ACTUATOR_CONTROLS (what the bridge saw)
         self.hil_repeats = 0             # HIL_SENSORs the bridge sent again (a slow answer): answered, not ticked
         self.handler_errors = 0
 
     # ------------------------------------------------------------------ wiring
     def add_link(self, ep: MavEndpoint, rates_hz: dict[str, float] | None = None, *, internal: bool = False,
-                 lockstep: bool = False, name: str = "companion") -> None:
+                 lockstep: bool = False, at_exchanges: bool = False, name: str = "companion") -> None:
         """A vehicle link; without `rates_hz` it is a GCS link, streaming at the SR_* parameters' rates.
         External links sign and verify with the vehicle's key when it has one; an `internal` link
         (in-process, a secure channel by construction) does not. A `lockstep` link is a companion's
-        in another process, kept in step with the HIL exchanges (common.lockstep)."""
+        in another process, kept in step with the HIL exchanges (common.lockstep). An `at_exchanges`
+        link (the scripted pilot's) is handled only at HIL exchanges, as in one process, so an FCU in
+        a process of its own handles it at the same exchanges."""
         self.links.append(ep)
+        if at_exchanges:
+            self._exchange_only.add(id(ep))
         if lockstep:
             from common.lockstep import FcuGate
             self.gates[id(ep)] = FcuGate(ep, name=f"vehicle {self.cfg.sysid}: {name}")
@@ -238,6 +244,9 @@ class Fcu:
         if self.hil_sensor_count == 0 and time.monotonic() - self._greeted_sim_wall >= SIM_GREET_EVERY_S:
             self._greet_sim()       # again until the simulator answers: a UDP greeting sent before it listened is lost
         handled = 0
+        gates = self.gates
+        for gate in gates.values():      # a companion's link: this spin's messages go out in one send
+            gate.ep.link.cork()
         for msg in self.sim.receive():
             kind = msg.get_type()
             if kind == "HIL_SENSOR":
@@ -256,10 +265,11 @@ class Fcu:
             if self._sim_silent_reported:
                 log.warning("simulator on %s answering again", self.sim.link.url)
                 self._sim_silent_reported = False
-        gates = self.gates
         for ep in self.links:
             gate = gates.get(id(ep)) if gates else None
             if gate is None:
+                if not handled and id(ep) in self._exchange_only:
+                    continue
                 msgs = ep.receive()
             elif handled:
                 msgs = gate.due(self.t_us)        # what the companion sent for this exchange
@@ -274,9 +284,11 @@ class Fcu:
                     log.exception("vehicle %d: handling %s failed", self.cfg.sysid, msg.get_type())
         for service in self.services:   # also while the simulator is absent: a GCS may still list parameters
             service.service(self.t_us)
-        if handled and gates:
-            for gate in gates.values():
+        if handled and gates and any(g.sent_since_tick for g in gates.values()):
+            for gate in gates.values():          # the companion runs at this exchange (common.lockstep)
                 gate.tick(self.t_us)
+        for gate in gates.values():
+            gate.ep.link.uncork()
         return handled
 
     def check_sim_alive(self) -> bool:
@@ -442,7 +454,7 @@ class Fcu:
         controls = [0.0] * 16
         for i, u in enumerate(self.motor_cmd):
             controls[i] = float(u)
-        armed = self.commander.armed
+        armed = self.armed_sent = self.commander.armed
         mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         self.sim.send(self.sim.mav.hil_actuator_controls_encode(self.t_us, controls, mode, 1))   # flags 1 = lockstep
 

@@ -186,8 +186,11 @@ class HilBridge:
         a, w = imu.accel_frd_mps2, imu.gyro_frd_rps
         msgs.append(m.hil_sensor_encode(t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1], mag[2],
                                         press_hpa, 0.0, alt_m, temp_c, bits, 0))
+        link = self.ep.link
+        link.cork()                          # the exchange's messages in one send
         for msg in msgs:
             self.ep.send(msg)
+        link.uncork()
         self._pending = msgs[-1:]            # the HIL_SENSOR, re-sent if the answer is slow
         self.awaiting = True
         self._sent_wall = time.monotonic()

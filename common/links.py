@@ -74,6 +74,8 @@ class Link(Protocol):
     def read(self) -> bytes: ...
     def wait_readable(self, timeout_s: float) -> bool: ...
     def fileno(self) -> int | None: ...
+    def cork(self) -> None: ...
+    def uncork(self) -> None: ...
     @property
     def connected(self) -> bool: ...
     def close(self) -> None: ...
@@ -195,6 +197,12 @@ class _LinkBase:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def cork(self) -> None:
+        """Hold writes until uncork() (stream links: one send for a burst of small messages)."""
+
+    def uncork(self) -> None:
+        """Send what cork() held."""
 
     def __enter__(self):
         return self
@@ -363,6 +371,7 @@ class _StreamLink(_LinkBase):
         self._lock = threading.RLock()
         self._txq = bytearray()
         self.tx_queue_max_bytes = TX_QUEUE_MAX_BYTES    # raised by users of large messages (camera frames)
+        self._corked = False
 
     # -- subclass hooks
     def _ensure(self) -> bool: raise NotImplementedError
@@ -411,20 +420,30 @@ class _StreamLink(_LinkBase):
             if self._closed or not self._ensure():
                 self._drop(len(data), "closed" if self._closed else "not connected")
                 return
-            if self._txq and not self._flush():
+            if self._txq and not self._corked and not self._flush():
                 self._drop(len(data), "connection lost")
                 return
             if len(self._txq) + len(data) > self.tx_queue_max_bytes:
                 self._drop(len(data), "output buffer full")
                 return
             self._txq += data
-            self._flush()
+            if not self._corked:
+                self._flush()
+
+    def cork(self) -> None:
+        self._corked = True
+
+    def uncork(self) -> None:
+        with self._lock:
+            self._corked = False
+            if self._txq and not self._closed and self._ensure():
+                self._flush()
 
     def read(self) -> bytes:
         with self._lock:
             if self._closed or not self._ensure():
                 return b""
-            if self._txq and not self._flush():
+            if self._txq and not self._corked and not self._flush():
                 return b""
             chunks = []
             for _ in range(16):
@@ -452,7 +471,7 @@ class _StreamLink(_LinkBase):
         with self._lock:
             if self._closed or not self._ensure():
                 return False
-            return not self._txq or self._flush()
+            return not self._txq or (self._flush() and not self._txq)
 
     def fileno(self) -> int | None:
         with self._lock:

@@ -5,15 +5,18 @@ sent at the next one. Across processes the same order is kept by TIMESYNC marker
 (MAVLink's TIMESYNC: tc1 = 0 is a request, an answer carries the responder's time in tc1 and
 echoes the request's ts1):
 
-- tick: after each HIL exchange it handled, the FCU sends TIMESYNC(tc1 = 0, ts1 = t ns) on the
-  link. Everything it sent the companion for that exchange went before it.
+- tick: after each HIL exchange in which it sent the companion anything (on any of its links),
+  the FCU sends TIMESYNC(tc1 = 0, ts1 = t ns) on each of them. Everything it sent the companion
+  for that exchange went before it. The companion's nodes act only on what they receive, so they
+  run only at such exchanges, in one process as in two (about 230 of the 1000 a second:
+  HIGHRES_IMU at 200 Hz and the other streams).
 - ready: the companion handles everything before the tick, runs its nodes, and answers
   TIMESYNC(tc1 = its time ns, ts1 = t ns). Everything it sent in reply went before the answer.
 - hello: on connecting, the companion sends TIMESYNC(tc1 = 1, ts1 = -1): ready for the first
   exchange.
-- The FCU handles the link's messages only at its HIL exchanges: at each one, those that came
-  before the companion's ready for the previous exchange (its hello at the first), waiting for
-  it. What came after waits for the next exchange.
+- The FCU handles the link's messages only at its HIL exchanges: at each one after a tick, those
+  that came before the companion's ready for it (its hello at the first exchange), waiting for
+  it. The companion sends nothing between a ready and the next tick.
 
 So the FCU and the companion see each other's messages at the same exchanges whatever the wall
 time, as in one process, and a seed gives the same flight. The FCU waits for its companion as
@@ -45,7 +48,9 @@ class FcuGate:
         self.name = name
         self.join_timeout_s = join_timeout_s
         self._held: deque = deque()
-        self._expect = HELLO_TS1            # the ready (its ts1) to wait for at the next exchange
+        self._expect = HELLO_TS1            # the ready (its ts1) to wait for at the next exchange; None: none
+        self.tx_at_tick = 0                 # ep.tx_messages after the last tick (what the FCU sent since)
+        self.ticks = 0
         self.state = "joining"              # joining, locked, gone
         self.waits = 0                      # exchanges that waited for the companion
         self.wait_s = 0.0                   # wall time spent waiting
@@ -56,11 +61,14 @@ class FcuGate:
         return self.state != "gone"
 
     def buffer(self) -> None:
-        """Between exchanges: keep what arrives for the next one."""
-        self._held.extend(self.ep.receive())
+        """Between exchanges: keep what arrives for the next one (a ready, once it is due)."""
+        if self._expect is not None:
+            self._held.extend(self.ep.receive())
 
     def due(self, t_us: int) -> list:
         """At the exchange of time t_us: what the companion sent for it (waiting for its ready)."""
+        if self._expect is None and self.state != "gone":
+            return []                        # no tick last exchange: the companion has not run since its ready
         self._held.extend(self.ep.receive())
         if self.state == "gone":
             out = [m for m in self._held if not is_marker(m)]
@@ -74,6 +82,7 @@ class FcuGate:
                 m = self._held.popleft()
                 if is_marker(m):
                     if m.tc1 != 0 and m.ts1 == self._expect:
+                        self._expect = None
                         if self.state == "joining":
                             self.state = "locked"
                             log.info("%s on %s: in lockstep from t = %.3f s", self.name, self.ep.link.url, t_us * 1e-6)
@@ -109,6 +118,10 @@ class FcuGate:
         self._held.clear()
         return out
 
+    @property
+    def sent_since_tick(self) -> bool:
+        return self.ep.tx_messages != self.tx_at_tick
+
     def tick(self, t_us: int) -> None:
         """After the exchange of time t_us: everything for it has been sent."""
         if self.state == "gone":
@@ -116,9 +129,11 @@ class FcuGate:
         m = self.ep.mav
         self.ep.send(m.timesync_encode(0, t_us * 1000))
         self._expect = t_us * 1000
+        self.tx_at_tick = self.ep.tx_messages
+        self.ticks += 1
 
     def stats(self) -> dict:
-        return {"state": self.state, "waits": self.waits, "wait_s": round(self.wait_s, 3)}
+        return {"state": self.state, "ticks": self.ticks, "waits": self.waits, "wait_s": round(self.wait_s, 3)}
 
 
 class CompanionEnd:
@@ -256,6 +271,8 @@ class CompanionSync:
                     if any(x != t for x in ticks):
                         raise RuntimeError(f"lockstep: the FCU's links are at different ticks {ticks}")
                     if self.frames is None or self.frames.complete(t):
+                        for e in self.ends:          # the step's messages go out in one send, at ready()
+                            e.ep.link.cork()
                         return t
                     if self.frames.gone:
                         return None
@@ -278,3 +295,4 @@ class CompanionSync:
     def ready(self) -> None:
         for e in self.ends:
             e.ready()
+            e.ep.link.uncork()

@@ -52,6 +52,9 @@ EXPLORE_MARGIN_S = 8.0         # after the longest planned exploration
 SURVEYS = ("full", "short", "pads")       # pads: 7 m x 7 m round the first pad (the tests' one-vehicle mission)
 
 
+VEHICLE_ROLES = ("sim", "companion", "bridge", "fcu")   # vehicle:K:ROLE (2 processes: sim, companion; 3: bridge, fcu, companion)
+
+
 class MissionError(SflyError):
     """A mission that cannot be run as asked."""
 
@@ -72,7 +75,9 @@ class MissionOptions:
     build_every_s: float = 30.0
     plan_wait_s: float = 900.0        # wall time a vehicle waits for its plan at the due time
     ground: bool = True               # False: no ground station (the baseline: VO + EKF alone, hold, land)
-    processes_per_vehicle: int = 2    # 1: the vehicle in one process; 2: its sim half + FCU, and its companion
+    processes_per_vehicle: int = 2    # 1: the vehicle in one process; 2: its sim half + FCU, and its companion;
+                                      # 3: its simulator half, its FCU and its companion
+    duration_s: float | None = None   # stop every vehicle at this simulated time (None: when it has landed)
 
 
 @dataclass(frozen=True)
@@ -91,8 +96,10 @@ def check_options(o: MissionOptions) -> None:
         raise MissionError(f"--vehicles {o.vehicles}: at least one")
     if o.vehicles > len(TAKEOFF_NED):
         raise MissionError(f"--vehicles {o.vehicles}: the firefighter area has {len(TAKEOFF_NED)} take-off pads")
-    if o.processes_per_vehicle not in (1, 2):
-        raise MissionError(f"--processes-per-vehicle {o.processes_per_vehicle}: 1 or 2")
+    if o.duration_s is not None and not o.duration_s > 0:
+        raise MissionError(f"--duration {o.duration_s}: must be positive")
+    if o.processes_per_vehicle not in (1, 2, 3):
+        raise MissionError(f"--processes-per-vehicle {o.processes_per_vehicle}: 1, 2 or 3")
     if o.survey not in SURVEYS:
         raise MissionError(f"--survey {o.survey}: unknown (known: {', '.join(SURVEYS)})")
     sc = o.scenario
@@ -309,7 +316,7 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
     def start(part: str, extra: list[str]) -> subprocess.Popen:
         logs[part] = open(out / "logs" / f"{part.replace(':', '')}.log", "w")
         cmd = pre(part) + base + ["--only", part] + extra
-        piped = part == "ground" or part.endswith(":sim")
+        piped = part == "ground" or part.endswith((":sim", ":bridge", ":fcu"))
         return subprocess.Popen(cmd, stdout=subprocess.PIPE if piped else logs[part], stderr=logs[part],
                                 text=True, cwd=Path(__file__).resolve().parent.parent)
 
@@ -330,24 +337,27 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
     failures: dict[str, str] = {}
     first: dict[str, str] = {}
     url = None
-    split = o.processes_per_vehicle == 2
+    n = o.processes_per_vehicle
+    roles = {1: [""], 2: [":sim", ":companion"], 3: [":bridge", ":fcu", ":companion"]}[n]
     try:
         if o.ground:
             procs["ground"] = start("ground", ["--ground", listen or o.ground_listen])
             url = first_line("ground", "listening on ")[0]     # "ground station: listening on tcp:HOST:PORT ..."
         ground_arg = ["--ground", url] if url else []
         for k in range(o.vehicles):
-            if not split:
-                procs[f"vehicle:{k + 1}"] = start(f"vehicle:{k + 1}", ground_arg)
-                continue
-            procs[f"vehicle:{k + 1}:sim"] = start(f"vehicle:{k + 1}:sim", ground_arg)
-        for k in range(o.vehicles if split else 0):
-            urls = first_line(f"vehicle:{k + 1}:sim", "companion links on ")
-            procs[f"vehicle:{k + 1}:companion"] = start(f"vehicle:{k + 1}:companion",
-                                                        ground_arg + ["--companion", ",".join(urls)])
+            procs[f"vehicle:{k + 1}{roles[0]}"] = start(f"vehicle:{k + 1}{roles[0]}", ground_arg)
+        for k in range(o.vehicles if n > 1 else 0):
+            v = f"vehicle:{k + 1}"
+            if n == 2:
+                urls = first_line(f"{v}:sim", "companion links on ")
+            else:
+                hil, _, frames = first_line(f"{v}:bridge", "bridge on ")[:3]    # "... bridge on HIL frames FRAMES"
+                procs[f"{v}:fcu"] = start(f"{v}:fcu", ["--links", hil])
+                urls = first_line(f"{v}:fcu", "companion links on ") + [frames]
+            procs[f"{v}:companion"] = start(f"{v}:companion", ground_arg + ["--links", ",".join(urls)])
         t_end = time.monotonic() + timeout_s
         for k in range(o.vehicles):
-            parts = [f"vehicle:{k + 1}:sim", f"vehicle:{k + 1}:companion"] if split else [f"vehicle:{k + 1}"]
+            parts = [f"vehicle:{k + 1}{r}" for r in roles]
             codes = []
             for part in parts:
                 p = procs[part]
@@ -544,17 +554,21 @@ def register(sub) -> None:
                         "whole firefighter area, about five minutes each")
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550", help="each vehicle's GCS link ('none': no GCS link)")
     p.add_argument("--ground", default="tcpin:127.0.0.1:0", help="the ground station's listening URL")
-    p.add_argument("--processes-per-vehicle", type=int, default=2,
+    p.add_argument("--processes-per-vehicle", type=int, default=2, choices=(1, 2, 3),
                    help="2 (default): each vehicle's simulator half + FCU in one process and its companion in "
-                        "another, in lockstep over TCP; 1: both in one process")
-    p.add_argument("--companion", help="with --only vehicle:K:companion: the three URLs the sim part printed "
-                   "(vision, control, frames), comma-separated")
+                        "another, in lockstep over TCP; 3: the simulator half, the FCU and the companion each "
+                        "in its own; 1: all in one")
+    p.add_argument("--duration", type=float, help="stop every vehicle at this simulated time, landed or not "
+                   "(default: the whole mission)")
+    p.add_argument("--links", help="with --only vehicle:K:companion: the three URLs the other parts printed "
+                   "(vision, control, frames), comma-separated; with --only vehicle:K:fcu: the bridge part's HIL URL")
     p.add_argument("--out", required=True)
     p.add_argument("--options", help="the mission's options as JSON (what `sfly mission` writes to DIR/mission.json; "
                    "for the parts on other hosts)")
     p.add_argument("--only", help="one part, for processes on other hosts (the same options everywhere): "
                    "'ground' (listens on --ground), 'vehicle:K' (connects to --ground tcp:HOST:PORT), "
-                   "'vehicle:K:sim' and 'vehicle:K:companion' (its two processes), "
+                   "'vehicle:K:sim' and 'vehicle:K:companion' (its two processes), 'vehicle:K:bridge', 'vehicle:K:fcu' "
+                   "and 'vehicle:K:companion' (its three), "
                    "'summary' (summary.json, report.html, mission.rrd of a folder the parts wrote)")
     p.set_defaults(func=cmd_mission)
 
@@ -564,7 +578,7 @@ def cmd_mission(args) -> int:
     sc = load_scenario(args.scenario) if args.scenario else None
     o = MissionOptions(vehicles=args.vehicles, seed=args.seed, scenario=sc, survey=args.survey,
                        gcs_url=None if args.gcs in ("", "none") else args.gcs, ground_listen=args.ground,
-                       processes_per_vehicle=args.processes_per_vehicle)
+                       processes_per_vehicle=args.processes_per_vehicle, duration_s=args.duration)
     if args.options:
         try:
             o = options_from_dict(json.loads(Path(args.options).read_text()), args.options)
@@ -573,13 +587,13 @@ def cmd_mission(args) -> int:
         o = dataclasses.replace(o, ground_listen=args.ground if args.only == "ground" else o.ground_listen)
     out = Path(args.out)
     if args.only:
-        return run_part(args.only, out, o, args.ground, companion=args.companion)
+        return run_part(args.only, out, o, args.ground, links=args.links)
     s = run_mission(out, o)
     print(summary_line(s) + f": {args.out}")
     return 0 if not s.get("failures") and s.get("all_at_cao_poses") else 1
 
 
-def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, companion: str | None = None) -> int:
+def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, links: str | None = None) -> int:
     """One part of a mission (`--only`)."""
     from groundstation.link import parse_url
     if part == "ground":
@@ -594,9 +608,10 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, companion
         try:
             k = int(bits[1])
         except ValueError:
-            raise MissionError(f"--only {part}: expected vehicle:K[:sim|:companion] with K a number") from None
-        if len(bits) > 3 or role not in (None, "sim", "companion"):
-            raise MissionError(f"--only {part}: expected vehicle:K, vehicle:K:sim or vehicle:K:companion")
+            raise MissionError(f"--only {part}: expected vehicle:K[:ROLE] with K a number") from None
+        if len(bits) > 3 or role not in (None, *VEHICLE_ROLES):
+            raise MissionError(f"--only {part}: expected vehicle:K or vehicle:K:ROLE with ROLE one of "
+                               f"{', '.join(VEHICLE_ROLES)}")
         if not 1 <= k <= o.vehicles:
             raise MissionError(f"--only {part}: the mission has vehicles 1..{o.vehicles}")
         if not o.ground:
@@ -604,10 +619,12 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, companion
         else:
             parse_url(ground_url, listen=False)
         check_options(dataclasses.replace(o, ground_listen="tcpin:127.0.0.1:0"))
-        if role == "companion":
-            urls = tuple((companion or "").split(","))
-            if len(urls) != 3:
-                raise MissionError(f"--only {part}: --companion needs the sim part's three URLs (vision,control,frames)")
+        if role in ("companion", "fcu"):
+            urls = tuple((links or "").split(","))
+            if len(urls) != (3 if role == "companion" else 1):
+                raise MissionError(f"--only {part}: --links needs " + (
+                    "the three URLs the sim (or FCU and bridge) parts printed: vision,control,frames"
+                    if role == "companion" else "the bridge part's HIL URL"))
             for u in urls:
                 parse_url(u, listen=False)
         elif (out / f"mav{k}").exists():
@@ -622,6 +639,17 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, companion
             return 0
         from bridge.camera import set_render_threads
         set_render_threads(max(1, (os.cpu_count() or 1) // o.vehicles))
+        if role == "fcu":
+            from tools.mission_vehicle import run_fcu
+            run_fcu(job, urls[0], announce=lambda line: print(line, flush=True))
+            print(f"mav{k} fcu: done: {out / f'mav{k}'}")
+            return 0
+        if role == "bridge":
+            from tools.mission_vehicle import run_bridge
+            sm = run_bridge(job, announce=lambda line: print(line, flush=True))
+            landed = not sm["vehicles"][0]["armed_at_end"]
+            print(f"mav{k} bridge: {sm['sim_time_s']:.0f} s, {'landed' if landed else 'NOT landed'}: {out / f'mav{k}'}")
+            return 0 if landed else 1
         if role == "sim":
             from tools.mission_vehicle import run_sim
             sm = run_sim(job, announce=lambda line: print(line, flush=True))

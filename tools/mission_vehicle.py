@@ -7,11 +7,17 @@ own logic: the PLAN from the ground station, the link cuts and the landing). The
 two MAVLink links (the vision node's and the control node's) and the cameras' frames:
 
 - one process (`run_together`): memory links and the in-process frame queue; after every HIL
-  exchange the companion's nodes run.
+  exchange in which the FCU sent the companion something, the companion's nodes and the
+  mission's logic run.
 - two processes (`run_sim` and `run_companion`, `sfly mission --only vehicle:K:sim` and
   `vehicle:K:companion`): TCP links the sim part listens on and the companion connects to, and
-  the bridge's frame link. common.lockstep keeps the companion's nodes on the same exchanges as in
-  one process, so a seed flies the same mission either way.
+  the bridge's frame link.
+- three processes (`run_bridge`, `run_fcu`, `run_companion`: `vehicle:K:bridge`, `vehicle:K:fcu`,
+  `vehicle:K:companion`): the bridge alone (tools.sim.Simulation with a remote autopilot), the
+  FCU on its HIL link, the companion.
+
+common.lockstep keeps the companion on the same exchanges across processes as in one, so a seed
+flies the same bytes in every layout (tests/test_lockstep.py).
 
 Either way the companion decides its own landing (MAV_CMD_NAV_LAND on its link), and the sim
 part ends the run when the vehicle has flown and is disarmed, or at the mission's time limit.
@@ -36,6 +42,12 @@ def _mission():
     return m
 
 
+def time_limit_s(o, sched) -> float:
+    """Where the run stops if the vehicle has not landed by then (simulation time)."""
+    limit = sched.plan_due_s + 600.0
+    return limit if o.duration_s is None else min(limit, o.duration_s)
+
+
 class SimPart:
     """The simulator half and the FCU of mission vehicle `job.index`."""
 
@@ -50,7 +62,7 @@ class SimPart:
         self.sysid = k + 1
         self.sched = m.schedule(o)
         self.sc = m._vehicle_scenario(o, k)
-        self.limit_s = self.sched.plan_due_s + 600.0
+        self.limit_s = time_limit_s(o, self.sched)
         self.split = split
         job.out.mkdir(parents=True, exist_ok=True)
 
@@ -66,9 +78,11 @@ class SimPart:
         self.frame_sender = None
         if not split:
             a, b = memory_pair("vision")
-            v.fcu.add_link(MavEndpoint(b, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
             c, d = memory_pair("companion")
-            v.fcu.add_link(MavEndpoint(d, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
+            self._fcu_eps = [MavEndpoint(b, sysid=self.sysid, compid=1), MavEndpoint(d, sysid=self.sysid, compid=1)]
+            for ep in self._fcu_eps:
+                v.fcu.add_link(ep, ONBOARD_RATES_HZ, internal=True)
+            self._tx = 0
             self.companion_links = (a, c)
             self.urls = None
             return
@@ -112,6 +126,13 @@ class SimPart:
         v = self.v
         if v.bridge.cameras is not None and (self.companion_stopped or self._companion_gone()):
             v.bridge.cameras = None                 # the camera went with the companion: nothing more to render
+
+    def companion_due(self) -> bool:
+        """One process: whether the FCU sent the companion anything at the last exchange (its nodes
+        run then, as common.lockstep ticks them in another process)."""
+        tx = sum(ep.tx_messages for ep in self._fcu_eps)
+        due, self._tx = tx != self._tx, tx
+        return due
 
     def _companion_gone(self) -> bool:
         gates = self.v.fcu.gates
@@ -162,7 +183,7 @@ class CompanionPart:
         self.cuts = [(f.t_s, f.t_s + f.duration_s) for f in faults if f.kind == "ground_link_cut"]
         self.stop_s = min([f.t_s for f in faults if f.kind == "companion_stop"], default=math.inf)
         self.stopped = False
-        self.limit_s = sched.plan_due_s + 600.0
+        self.limit_s = time_limit_s(o, sched)
         self.nav = nav = VisionNavNode(vision_ep, sysid, frames, cams["cam0"], gear_height_m=af.gear_height_m,
                                        cfg=VisionNavConfig())
         hello = Hello(name, sysid, Hello.camera_dict(camera_info(cams["cam0"])),
@@ -194,15 +215,16 @@ class CompanionPart:
 
     # ------------------------------------------------------------------ before each exchange
     def pre(self, t_us: int) -> None:
-        """The mission's logic before the exchange of time t_us."""
+        """The mission's logic, at each of the companion's steps, for the exchanges from t_us on."""
         o, sched, node, ground, client = self.o, self.sched, self.node, self.ground, self.client
         t_s = t_us * 1e-6
         events = self.events
         if client is not None and not self.stopped:
             client.set_time(t_us * 1000)
         if t_s >= self.limit_s:
-            if not events or events[-1][1] != "mission time limit":
-                events.append((t_s, "mission time limit"))
+            what = "mission time limit" if self.o.duration_s is None else "the mission's duration"
+            if not events or events[-1][1] != what:
+                events.append((t_s, what))
             return
         if self.stopped:
             return
@@ -359,13 +381,13 @@ def run_together(job) -> dict:
     cp.connect()
     t0 = time.monotonic()
     try:
-        while True:
-            cp.pre(sp.t_us)
-            if sp.done():
-                break
+        cp.pre(0)
+        while not sp.done():
             sp.companion_stopped = cp.stopped
             sp.tick()
-            cp.spin()
+            if sp.companion_due():         # the companion runs when the FCU has sent it something
+                cp.spin()
+                cp.pre(sp.t_us)
     finally:
         sp.sim.wall_s = time.monotonic() - t0
         truth = sp.v.record.truth_array()
@@ -391,18 +413,207 @@ def run_sim(job, announce=print) -> dict:
         sp.sim.wall_s = time.monotonic() - t0
         sp.close_links()
         summary = sp.finish()
-        truth = sp.v.record.truth_array()
-        m = _mission()
-        summary["companion_lost"] = sp._companion_gone()
-        (job.out / "sim.json").write_text(json.dumps(m._jsonable(summary), indent=1) + "\n")
-        comp = job.out / "companion.json"
-        if comp.is_file():                   # the companion was killed: the vehicle's figures are what is left
-            r = json.loads(comp.read_text())
-            r["wall_time_s"] = sp.sim.wall_s
-            r["pad_offset_ned_m"] = [0.0, sp.sc.spacing_m * job.index, 0.0]
-            _write_truth(job.out, truth, np.asarray(r["pad_offset_ned_m"]))
-            _finish_results(r, summary, job.out)
+        _close_vehicle(job, sp.sim, sp.v, summary, companion_lost=sp._companion_gone())
     return summary
+
+
+# --------------------------------------------------------------------------- three processes
+
+class BridgePart:
+    """The simulator half alone (tools.sim.Simulation with its autopilot in another process): the
+    physics, the sensors, the cameras on a lossless frame link, the truth."""
+
+    def __init__(self, job):
+        from bridge.camera_rig import frame_link_sink
+        from common.framelink import FrameSender
+        from common.links import open_link
+        from tools.sim import Simulation
+        m = _mission()
+        o, k = job.options, job.index
+        self.job, self.sysid = job, k + 1
+        self.sc = m._vehicle_scenario(o, k)
+        job.out.mkdir(parents=True, exist_ok=True)
+
+        class OneVehicle(Simulation):
+            def _build_vehicle(self, i: int):
+                return super()._build_vehicle(k)
+
+        self.sim = sim = OneVehicle(self.sc, gcs_url=None, out_dir=job.out, speed=0, remote_autopilot=True)
+        self.v = v = sim.vehicles[0]
+        self.step_us = 1_000_000 // self.sc.hil_rate_hz
+        self.frame_link = open_link("tcpin:127.0.0.1:0")
+        self.frame_sender = FrameSender(self.frame_link, lossless=True)
+        v.cameras.add_sink(frame_link_sink(self.frame_sender, v.cameras))
+        self.urls = (sim.hil_url(v), f"tcp:127.0.0.1:{self.frame_link.local_address[1]}")
+
+    def run(self) -> None:
+        sim, v = self.sim, self.v
+        link = v.bridge.ep.link
+        t_end = time.monotonic() + 120.0
+        while not link.connected:                    # the FCU first: the first exchange waits for it
+            if time.monotonic() > t_end:
+                raise _mission().MissionError(f"mav{self.sysid}: no FCU on {self.urls[0]} after 120 s")
+            time.sleep(0.005)
+        while not sim.autopilot_gone:
+            sim.run((sim.t_us + self.step_us) * 1e-6)
+            if v.bridge.cameras is not None and self.frame_sender.dropped and not self.frame_link.connected:
+                v.bridge.cameras = None              # the companion (the cameras' reader) has gone
+
+    def finish(self, fcu_json: Path, wait_s: float = 120.0) -> dict:
+        """Close the run folder with the FCU part's fcu.json merged in."""
+        from tools.sim import hover_stats
+        self.frame_link.close()
+        self.v.bridge.ep.link.close()
+        t_end = time.monotonic() + wait_s
+        while not fcu_json.is_file() and time.monotonic() < t_end:
+            time.sleep(0.05)
+        f = json.loads(fcu_json.read_text()) if fcu_json.is_file() else None
+        summary = self.sim.finish({"fcu": f} if f is not None else None)
+        if f is not None:
+            s = summary["vehicles"][0]
+            s["commands"] = f["commands"]
+            s["rotor_failure_detected"] = f["rotor_failure_detected"]
+            s["hover"] = hover_stats(self.v.record.truth_array(), [tuple(x) for x in f["setpoints"]])
+            summary["companion_links"] = f["companion_links"]
+            cfg = self.job.out / "config.json"
+            d = json.loads(cfg.read_text())
+            d["summary"] = _mission()._jsonable(summary)
+            d["parameters"] = {f"vehicle{self.sysid}": f["parameters"]}
+            cfg.write_text(json.dumps(d, indent=2, default=str) + "\n")
+        summary["frame_link"] = {"sent": self.frame_sender.sent, "dropped": self.frame_sender.dropped}
+        return summary
+
+
+class FcuPart:
+    """The FCU alone, on the bridge part's HIL link: its GCS link, the scripted pilot (arm, take
+    off) and the companion's two lockstep links."""
+
+    def __init__(self, job, hil_url: str):
+        import airframes
+        from autopilot.telemetry import ONBOARD_RATES_HZ
+        from common.links import open_link
+        from common.mavlink_io import MavEndpoint
+        from common.tlog import TlogWriter
+        from tools.sim import build_fcu
+        m = _mission()
+        o, k = job.options, job.index
+        self.job, self.sysid = job, k + 1
+        sched = m.schedule(o)
+        sc = m._vehicle_scenario(o, k)
+        af = airframes.load(sc.airframe, sc.jsbsim_model)
+        self.limit_s = time_limit_s(o, sched)
+        self.step_us = 1_000_000 // sc.hil_rate_hz
+        self._epoch_us = int(time.time() * 1e6)
+        self.tlogs = []
+        job.out.mkdir(parents=True, exist_ok=True)
+
+        def tlog(name: str):
+            w = TlogWriter(job.out / name)
+            self.tlogs.append(w)
+            return w
+
+        clock = lambda: self._epoch_us + max(0, self.fcu.t_us)
+        self.sim_ep = MavEndpoint(open_link(hil_url), sysid=self.sysid, compid=1)
+        self.setpoints: list = []
+
+        def on_pilot(msg):
+            if msg.get_type() == "POSITION_TARGET_LOCAL_NED":
+                self.setpoints.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z))
+
+        self.fcu, self.pilot = build_fcu(sc, af, k, self.sim_ep, gcs_url=o.gcs_url, state_root=None, tlog=tlog,
+                                         clock=clock, on_pilot_message=on_pilot)
+        self.links = [open_link("tcpin:127.0.0.1:0") for _ in range(2)]
+        for link, name in zip(self.links, ("vision node", "control node")):
+            self.fcu.add_link(MavEndpoint(link, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True,
+                              lockstep=True, name=f"companion {name}")
+        self.urls = tuple(f"tcp:127.0.0.1:{link.local_address[1]}" for link in self.links)
+        self.flown = False
+
+    def run(self) -> None:
+        fcu, pilot, ep = self.fcu, self.pilot, self.sim_ep
+        t_end = time.monotonic() + 120.0
+        while not all(link.connected for link in self.links):
+            if time.monotonic() > t_end:
+                raise _mission().MissionError(f"mav{self.sysid}: no companion on {' '.join(self.urls)} after 120 s")
+            time.sleep(0.005)
+        was_up = False
+        while True:
+            t_next = 0 if fcu.t_us < 0 else fcu.t_us + self.step_us
+            self.flown |= not fcu.commander.landed
+            if self.flown and not fcu.armed_sent or t_next * 1e-6 >= self.limit_s:
+                return
+            while True:                          # the next exchange
+                if ep.wait(0.05) and fcu.spin():
+                    break
+                up = ep.link.connected
+                if was_up and not up:
+                    log.warning("mav%d: the bridge closed the HIL link at t = %.3f s", self.sysid, fcu.t_us * 1e-6)
+                    return
+                was_up |= up
+                if not ep.wait(0.0):
+                    fcu.spin()                   # the GCS link, while the bridge is silent
+            pilot.spin()
+
+    def finish(self) -> Path:
+        """fcu.json (what the bridge part merges into the run folder), then the links closed."""
+        f = self.fcu
+        d = {"commands": [(round(t, 2), c, r) for t, c, r in self.pilot.results],
+             "rotor_failure_detected": None if f.detected_rotor is None else {
+                 "motor": f.detected_rotor + 1, "t_s": f.rotor_failure_t_us * 1e-6},
+             "setpoints": self.setpoints, "parameters": f.params.as_dict(),
+             "companion_links": {n: g.stats() for n, g in zip(("vision", "control"), f.gates.values())},
+             "hil_repeats": f.hil_repeats, "t_s": f.t_us * 1e-6}
+        for w in self.tlogs:
+            w.close()
+        path = self.job.out / "fcu.json"
+        tmp = path.with_suffix(".part")
+        tmp.write_text(json.dumps(_mission()._jsonable(d), indent=1) + "\n")
+        os.replace(tmp, path)
+        for link in self.links:
+            link.close()
+        self.sim_ep.link.close()
+        return path
+
+
+def run_bridge(job, announce=print) -> dict:
+    """`--only vehicle:K:bridge`: the simulator half; `announce` gets the line with its HIL and frame
+    URLs. Writes sim.json last; returns its summary."""
+    bp = BridgePart(job)
+    announce(f"vehicle {bp.sysid}: bridge on {bp.urls[0]} frames {bp.urls[1]}")
+    t0 = time.monotonic()
+    try:
+        bp.run()
+    finally:
+        bp.sim.wall_s = time.monotonic() - t0
+        summary = bp.finish(job.out / "fcu.json")
+        _close_vehicle(job, bp.sim, bp.v, summary, companion_lost=bp.frame_sender.dropped > 0)
+    return summary
+
+
+def run_fcu(job, hil_url: str, announce=print) -> None:
+    """`--only vehicle:K:fcu`: the FCU; `announce` gets the line with the companion's two URLs."""
+    fp = FcuPart(job, hil_url)
+    announce(f"vehicle {fp.sysid}: companion links on {' '.join(fp.urls)}")
+    try:
+        fp.run()
+    finally:
+        fp.finish()
+
+
+def _close_vehicle(job, sim, v, summary: dict, companion_lost: bool) -> None:
+    """sim.json, written last; if the companion was killed, vehicle.json from what it left."""
+    truth = v.record.truth_array()
+    m = _mission()
+    summary["companion_lost"] = companion_lost
+    (job.out / "sim.json").write_text(json.dumps(m._jsonable(summary), indent=1) + "\n")
+    comp = job.out / "companion.json"
+    if comp.is_file():                   # the companion was killed: the vehicle's figures are what is left
+        r = json.loads(comp.read_text())
+        r["wall_time_s"] = sim.wall_s
+        offset = [0.0, sim.scenario.spacing_m * job.index, 0.0]
+        r["pad_offset_ned_m"] = offset
+        _write_truth(job.out, truth, np.asarray(offset))
+        _finish_results(r, summary, job.out)
 
 
 def _write_truth(out: Path, truth: np.ndarray, offset: np.ndarray) -> None:

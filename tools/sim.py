@@ -74,11 +74,52 @@ def gcs_url_for(base_url: str | None, index: int) -> str | None:
     return base_url
 
 
+def vehicle_home(scenario: Scenario, index: int) -> tuple[tuple[float, float, float], Origin]:
+    """Vehicle `index`'s pad offset (NED from the scenario's origin) and its home."""
+    sc = scenario
+    offset = (0.0, sc.spacing_m * index, 0.0)
+    o = sc.origin
+    lat, lon, alt = geodesy.ned_to_geodetic(offset, o.lat_deg, o.lon_deg, o.alt_amsl_m)
+    return offset, Origin(lat, lon, o.alt_amsl_m)
+
+
+def build_fcu(scenario: Scenario, airframe, index: int, sim_ep: MavEndpoint, *, gcs_url: str | None,
+              state_root: Path | None, tlog, clock, on_pilot_message=None) -> tuple[Fcu, ScriptedPilot]:
+    """Vehicle `index`'s FCU on `sim_ep` (its HIL link), with its GCS link (`gcs_url` as
+    gcs_url_for gives it) and the scripted pilot that flies the scenario's plan on an internal
+    link. `tlog(name)` opens a tlog (or None)."""
+    sc = scenario
+    sysid = index + 1
+    _, home = vehicle_home(sc, index)
+    links = []
+    url = gcs_url_for(gcs_url, index)
+    if url is not None:
+        links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
+    pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
+    state_dir = None if state_root is None else Path(state_root) / f"vehicle{sysid}"
+    fcu = Fcu(airframe, FcuConfig(sysid=sysid, home=home, state_dir=state_dir), sim_ep, links)
+    for name, value in sc.params.items():
+        try:
+            fcu.params.set(name, value, persist=False)
+        except SflyError as exc:
+            raise SflyError(f"scenario params: {exc}") from None
+    fcu.add_link(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock),
+                 ONBOARD_RATES_HZ, internal=True, at_exchanges=True)
+    pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
+    pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m, on_message=on_pilot_message)
+    return fcu, pilot
+
+
 class Simulation:
+    """`remote_autopilot`: the vehicles' FCUs run in other processes; each vehicle's HIL link
+    listens on TCP (bridge.ep.link.local_address) and every exchange waits for its answer."""
+
     def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
                  out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None,
-                 world: World | None = None):
+                 world: World | None = None, remote_autopilot: bool = False):
         self.scenario = scenario
+        self.remote_autopilot = remote_autopilot
+        self.autopilot_gone = False          # remote: an FCU closed its link (the run is over)
         self.out_dir = out_dir
         self.airframe = airframes.load(scenario.airframe, scenario.jsbsim_model)
         self.speed = speed if speed is not None else (1.0 if gcs_url not in (None, "", "none") else 0.0)
@@ -115,11 +156,8 @@ class Simulation:
     def _build_vehicle(self, i: int) -> Vehicle:
         sc = self.scenario
         sysid = i + 1
-        offset = (0.0, sc.spacing_m * i, 0.0)
-        o = sc.origin
-        lat, lon, alt = geodesy.ned_to_geodetic(offset, o.lat_deg, o.lon_deg, o.alt_amsl_m)
-        home = Origin(lat, lon, o.alt_amsl_m)
-        fdm = FlightDynamics(self.airframe, lat0_deg=lat, lon0_deg=lon, alt0_amsl_m=o.alt_amsl_m,
+        offset, home = vehicle_home(sc, i)
+        fdm = FlightDynamics(self.airframe, lat0_deg=home.lat_deg, lon0_deg=home.lon_deg, alt0_amsl_m=home.alt_amsl_m,
                              dt_s=1.0 / sc.physics_rate_hz)
         clock = lambda: self._epoch_us + self.t_us
         tlogs = []
@@ -131,7 +169,10 @@ class Simulation:
             tlogs.append(w)
             return w
 
-        sim_end, fcu_end = memory_pair(f"hil{sysid}")
+        if self.remote_autopilot:
+            sim_end, fcu_end = open_link("tcpin:127.0.0.1:0"), None
+        else:
+            sim_end, fcu_end = memory_pair(f"hil{sysid}")
         bridge_ep = MavEndpoint(sim_end, sysid=sysid, compid=51, tlog=tlog("hil.tlog"), clock_us=clock)
         bridge = HilBridge(self.airframe, fdm, bridge_ep,
                            BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz,
@@ -144,25 +185,12 @@ class Simulation:
         if self.renderer is not None:
             rig, queue = self._cameras(sysid, offset)
             bridge.cameras = rig
-        fcu_sim_ep = MavEndpoint(fcu_end, sysid=sysid, compid=1)
-        links = []
-        url = gcs_url_for(self.gcs_url, i)
-        if url is not None:
-            links.append(MavEndpoint(open_link(url), sysid=sysid, compid=1, tlog=tlog("gcs.tlog"), clock_us=clock))
-        pilot_end, fcu_api_end = memory_pair(f"api{sysid}")
-        state_dir = None if self.state_root is None else Path(self.state_root) / f"vehicle{sysid}"
-        fcu = Fcu(self.airframe, FcuConfig(sysid=sysid, home=home, state_dir=state_dir), fcu_sim_ep, links)
-        for name, value in sc.params.items():
-            try:
-                fcu.params.set(name, value, persist=False)
-            except SflyError as exc:
-                raise SflyError(f"scenario params: {exc}") from None
-        fcu.add_link(MavEndpoint(fcu_api_end, sysid=sysid, compid=1, tlog=tlog("api.tlog"), clock_us=clock),
-                     ONBOARD_RATES_HZ, internal=True)
         record = VehicleRecord(sysid, len(self.airframe.rotors))
-        pilot_ep = MavEndpoint(pilot_end, sysid=255, compid=190)      # a GCS's usual ids
-        pilot = ScriptedPilot(pilot_ep, sysid, sc.plan, home.alt_amsl_m,
-                              on_message=lambda m, r=record: self._on_pilot_message(r, m))
+        fcu = pilot = None
+        if fcu_end is not None:
+            fcu, pilot = build_fcu(sc, self.airframe, i, MavEndpoint(fcu_end, sysid=sysid, compid=1),
+                                   gcs_url=self.gcs_url, state_root=self.state_root, tlog=tlog, clock=clock,
+                                   on_pilot_message=lambda m, r=record: self._on_pilot_message(r, m))
         return Vehicle(i, sysid, home, offset, bridge, fcu, pilot, record, tlogs, rig, queue)
 
     def _cameras(self, sysid: int, offset):
@@ -198,11 +226,18 @@ class Simulation:
             for v in self.vehicles:
                 v.bridge.send_sensors()
             for v in self.vehicles:
-                v.fcu.spin()
+                if v.fcu is not None:
+                    v.fcu.spin()
             for v in self.vehicles:
-                if not v.bridge.collect():
+                if v.fcu is None:
+                    if not self._await_autopilot(v):
+                        self.autopilot_gone = True
+                        break
+                elif not v.bridge.collect():
                     raise BridgeError(f"vehicle {v.sysid}: autopilot did not answer HIL_SENSOR at "
                                       f"t = {self.t_us * 1e-6:.3f} s")
+            if self.autopilot_gone:
+                break
             if n % truth_every == 0:
                 for v in self.vehicles:
                     st = v.bridge.state
@@ -212,7 +247,8 @@ class Simulation:
                     v.record.add_motors(self.t_us * 1e-6, v.bridge.controls)
             for v in self.vehicles:
                 v.bridge.advance()
-                v.pilot.spin()
+                if v.pilot is not None:
+                    v.pilot.spin()
             n += 1
             self.t_us += us_per_exchange
             if self.speed > 0:
@@ -220,6 +256,23 @@ class Simulation:
                 if delay > 0:
                     time.sleep(delay)
         self.wall_s = time.monotonic() - t0
+
+    def _await_autopilot(self, v: Vehicle) -> bool:
+        """Remote: wait for this exchange's answer; False once the FCU has closed its link."""
+        ep = v.bridge.ep
+        was_up = ep.link.connected
+        while not v.bridge.collect():
+            up = ep.link.connected
+            if was_up and not up:
+                log.info("vehicle %d: the autopilot closed the HIL link at t = %.3f s", v.sysid, self.t_us * 1e-6)
+                return False
+            was_up |= up
+            ep.wait(0.05)
+        return True
+
+    def hil_url(self, v: Vehicle) -> str:
+        """Remote: the URL the vehicle's FCU connects to."""
+        return f"tcp:127.0.0.1:{v.bridge.ep.link.local_address[1]}"
 
     # ------------------------------------------------------------------ results
     def finish(self, extra: dict | None = None) -> dict:
@@ -242,7 +295,7 @@ class Simulation:
             write_effective(self.scenario, {
                 "airframe": dataclasses.asdict(self.airframe) | {"folder": str(self.airframe.folder)},
                 "gcs_url": self.gcs_url, "speed": self.speed, "summary": summary,
-                "parameters": {f"vehicle{v.sysid}": v.fcu.params.as_dict() for v in self.vehicles},
+                "parameters": {f"vehicle{v.sysid}": v.fcu.params.as_dict() for v in self.vehicles if v.fcu is not None},
             } | (extra or {}), self.out_dir / "config.json")
         return summary
 
@@ -253,7 +306,7 @@ class Simulation:
         names = {0: "ok", 1: "off", 2: "stuck"}
         events = [(t, f"motor {m or 'all'} {names.get(k, k)}") for t, m, k in v.bridge.failure_events]
         emphasise = None
-        if v.fcu.detected_rotor is not None:
+        if v.fcu is not None and v.fcu.detected_rotor is not None:
             i = v.fcu.detected_rotor
             events.append((v.fcu.rotor_failure_t_us * 1e-6, f"motor {i + 1} detected"))
             emphasise = {i + 1: "grey", opposite_rotor(self.airframe, i) + 1: "red"}
@@ -273,9 +326,9 @@ class Simulation:
             s = {"sysid": v.sysid, "max_altitude_m": float(alt.max()),
                  "final_altitude_m": float(alt[-1]), "armed_at_end": v.bridge.armed,
                  "hover": hover_stats(truth, v.record.setpoints),
-                 "commands": [(round(t, 2), c, r) for t, c, r in v.pilot.results],
+                 "commands": [(round(t, 2), c, r) for t, c, r in v.pilot.results] if v.pilot is not None else [],
                  "failures_injected": v.bridge.failure_events,
-                 "rotor_failure_detected": None if v.fcu.detected_rotor is None else {
+                 "rotor_failure_detected": None if v.fcu is None or v.fcu.detected_rotor is None else {
                      "motor": v.fcu.detected_rotor + 1, "t_s": v.fcu.rotor_failure_t_us * 1e-6},
                  "hil_link": v.bridge.ep.stats(), "collisions": v.bridge.collisions}
             if v.cameras is not None:

@@ -40,9 +40,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="where the runs go (default: a temporary folder)")
     ap.add_argument("--baseline", action="store_true", help="also the mission without the ground station")
     ap.add_argument("--one-core", action="store_true", help="also with every process on one core")
+    ap.add_argument("--processes-per-vehicle", type=int, default=2, help="2 (default): sim half + FCU, companion; 1")
     a = ap.parse_args(argv)
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="sfly-bench-mission-"))
-    o = MissionOptions(vehicles=a.vehicles, survey=a.survey, seed=a.seed, gcs_url=None)
+    o = MissionOptions(vehicles=a.vehicles, survey=a.survey, seed=a.seed, gcs_url=None,
+                       processes_per_vehicle=a.processes_per_vehicle)
     s = _run(root / "mission", o)
     print(summary_line(s))
     print(f"wall {s['wall_time_s']:.0f} s for {s['sim_time_s']:.0f} s simulated ({s['real_time_factor']:.3f}x, "

@@ -64,8 +64,11 @@ def namespaces():
             if subprocess.run(c, capture_output=True).returncode != 0:
                 yield None
                 return
+        # `hosts` for three processes a vehicle: the simulator halves on the ground's host (as a HIL
+        # bench's PC), the FCUs and companions on the other: the HIL and frame links cross the veth pair
         yield {"ground": g, "vehicles": v, "ground_ip": f"{net}.1",
-               "prefix": lambda part: ["ip", "netns", "exec", g if part == "ground" else v]}
+               "prefix": lambda part: ["ip", "netns", "exec", g if part == "ground" or part.endswith(":bridge") else v],
+               "hosts": lambda part: f"{net}.1" if part.endswith(":bridge") else None}
     finally:
         for ns in (g, v):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
@@ -96,7 +99,7 @@ def mission(tmp_path_factory):
     out = root / "run"
     port = free_port()
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=10.0, hold_s=4.0,
-                       build_every_s=20.0)
+                       build_every_s=20.0, processes_per_vehicle=2)
     with namespaces() as ns:
         pre = ns["prefix"]("vehicle:1") if ns is not None else []
         gcs = subprocess.Popen(pre + [sys.executable, "-c", GCS_LISTENER, f"udpin:127.0.0.1:{port}",
@@ -126,6 +129,20 @@ def test_the_parts_ran_in_namespaces_of_their_own(mission):
     log = (out / "logs" / "ground.log").read_text()
     assert f"listening on tcp:{ns['ground_ip']}:" in log
     assert s["failures"] == {} and s["per_vehicle"]["mav1"]["localised"] >= 10
+
+
+def test_the_vehicle_and_its_companion_ran_as_processes_in_lockstep(mission):
+    """The vehicle's simulator half + FCU in one process, its companion in another (the fixture's
+    layout), kept on the same exchanges over TCP (common.lockstep)."""
+    out, s, _ = mission
+    sim = json.loads((out / "mav1" / "sim.json").read_text())
+    links = sim["companion_links"]
+    assert set(links) == {"vision", "control"}
+    for name, g in links.items():          # ticked at ~230 exchanges a second, every one answered
+        assert g["state"] == "locked" and g["ticks"] > 150 * s["sim_time_s"], (name, g)
+    assert sim["frame_link"]["sent"] > 0 and not sim["companion_lost"]
+    assert "companion links on tcp:127.0.0.1:" in (out / "logs" / "vehicle1sim.log").read_text()
+    assert (out / "logs" / "vehicle1companion.log").is_file()
 
 
 def test_the_mission_completes_with_every_vehicle_at_its_pose(mission):
@@ -215,7 +232,7 @@ def test_three_vehicles_with_a_fault_each(tmp_path):
     p.write_text('[[faults]]\nkind = "ground_link_cut"\nvehicle = 1\nt_s = 35.0\nduration_s = 20.0\n'
                  '[[faults]]\nkind = "rotor"\nvehicle = 2\nt_s = 45.0\nmotor = 3\n'
                  '[[faults]]\nkind = "companion_stop"\nvehicle = 3\nt_s = 50.0\n')
-    o = MissionOptions(vehicles=3, survey="short", gcs_url=None, scenario=load_scenario(p))
+    o = MissionOptions(vehicles=3, survey="short", gcs_url=None, scenario=load_scenario(p), processes_per_vehicle=3)
     s = run_mission(tmp_path / "run", o)
     pv = s["per_vehicle"]
     ev1 = [e for _, e in pv["mav1"]["events"]]
@@ -243,7 +260,7 @@ def test_the_same_seed_flies_the_same_mission_on_a_busy_machine(mission, tmp_pat
     from conftest import free_port
     first, s1, _ = mission
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{free_port()}", map_time_s=10.0,
-                       hold_s=4.0, build_every_s=20.0)
+                       hold_s=4.0, build_every_s=20.0, processes_per_vehicle=2)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
         s2 = run_mission(tmp_path / "run", o)
@@ -261,3 +278,33 @@ def test_the_same_seed_flies_the_same_mission_on_a_busy_machine(mission, tmp_pat
     g1, g2 = (json.loads((d / "map" / "ground.json").read_text()) for d in (first, second))
     assert g1["localisations_rows"] == g2["localisations_rows"]
     assert s1["per_vehicle"]["mav1"]["cao_pose_error_m"] == s2["per_vehicle"]["mav1"]["cao_pose_error_m"]
+
+
+def test_a_killed_companion_process_is_landed_by_its_fcu(tmp_path):
+    """The companion_stop fault in three processes: the companion's process is killed (SIGKILL)
+    in flight; its FCU reports it gone once and flies on alone, its vision failsafe lands the
+    vehicle, and the run folder says what happened (the faster cousin of the slow faults test)."""
+    from common.config import load_scenario
+    p = tmp_path / "kill.toml"
+    p.write_text('[[faults]]\nkind = "companion_stop"\nvehicle = 1\nt_s = 10.0\n')
+    o = MissionOptions(vehicles=1, survey="pads", gcs_url=None, ground=False, scenario=load_scenario(p),
+                       processes_per_vehicle=3, duration_s=60.0)
+    out = tmp_path / "run"
+    with namespaces() as ns:               # (where it can) the bridge on another host than the FCU
+        if ns is not None:
+            s = run_mission(out, o, prefix=ns["prefix"], hosts=ns["hosts"])
+            assert f"bridge on tcp:{ns['ground_ip']}:" in (out / "logs" / "vehicle1bridge.log").read_text()
+        else:
+            s = run_mission(out, o)
+    v = json.loads((out / "mav1" / "vehicle.json").read_text())
+    assert v["landed"] and v["sim_time_s"] < 60.0, v.get("sim_time_s")    # landed and disarmed by its failsafe
+    assert "companion stopped" in [e for _, e in v["events"]]
+    sim = json.loads((out / "mav1" / "sim.json").read_text())
+    assert sim["companion_lost"] and {g["state"] for g in sim["companion_links"].values()} == {"gone"}
+    fcu_log = (out / "logs" / "vehicle1fcu.log").read_text()
+    assert fcu_log.count("gone at t = 10.0") == 2, fcu_log[-2000:]     # once per link, at the kill
+    comp_log = (out / "logs" / "vehicle1companion.log").read_text()
+    assert "companion killed at t = 10.0" in comp_log
+    truth = np.loadtxt(out / "mav1" / "groundtruth_local.tum")
+    assert truth[-1, 3] > -0.3 and -truth[:, 3].max() > 2.0              # it had flown, it is down
+    assert s["failures"] == {}

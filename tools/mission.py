@@ -75,8 +75,8 @@ class MissionOptions:
     build_every_s: float = 30.0
     plan_wait_s: float = 900.0        # wall time a vehicle waits for its plan at the due time
     ground: bool = True               # False: no ground station (the baseline: VO + EKF alone, hold, land)
-    processes_per_vehicle: int = 2    # 1: the vehicle in one process; 2: its sim half + FCU, and its companion;
-                                      # 3: its simulator half, its FCU and its companion
+    processes_per_vehicle: int = 1    # 1: the vehicle in one process; 2: its sim half + FCU, and its companion;
+                                      # 3: its simulator half, its FCU and its companion (tools/mission_vehicle.py)
     duration_s: float | None = None   # stop every vehicle at this simulated time (None: when it has landed)
 
 
@@ -289,11 +289,12 @@ def options_from_dict(d: dict, where: str = "mission options") -> MissionOptions
 
 
 def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None, listen: str | None = None,
-                timeout_s: float = 7200.0) -> dict:
-    """The whole mission into `out`: the ground station and every vehicle as processes of their own
-    (`sfly mission --only ...`, started with `prefix(part)` before the command if given, e.g.
-    `ip netns exec NS`, and the ground station listening on `listen`, default o.ground_listen);
-    returns summary.json's dict. Each part's output goes to DIR/logs/<part>.log."""
+                hosts=None, timeout_s: float = 7200.0) -> dict:
+    """The whole mission into `out`: the ground station and every vehicle's parts as processes of
+    their own (`sfly mission --only ...`, started with `prefix(part)` before the command if given,
+    e.g. `ip netns exec NS`, the ground station listening on `listen`, default o.ground_listen, and
+    a vehicle's listening parts on `hosts(part)`, default 127.0.0.1); returns summary.json's dict.
+    Each part's output goes to DIR/logs/<part>.log."""
     import signal
     import subprocess
     import sys
@@ -315,7 +316,8 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
 
     def start(part: str, extra: list[str]) -> subprocess.Popen:
         logs[part] = open(out / "logs" / f"{part.replace(':', '')}.log", "w")
-        cmd = pre(part) + base + ["--only", part] + extra
+        host = hosts(part) if hosts is not None else None
+        cmd = pre(part) + base + ["--only", part] + extra + (["--listen-host", host] if host else [])
         piped = part == "ground" or part.endswith((":sim", ":bridge", ":fcu"))
         return subprocess.Popen(cmd, stdout=subprocess.PIPE if piped else logs[part], stderr=logs[part],
                                 text=True, cwd=Path(__file__).resolve().parent.parent)
@@ -554,12 +556,14 @@ def register(sub) -> None:
                         "whole firefighter area, about five minutes each")
     p.add_argument("--gcs", default="udpout:127.0.0.1:14550", help="each vehicle's GCS link ('none': no GCS link)")
     p.add_argument("--ground", default="tcpin:127.0.0.1:0", help="the ground station's listening URL")
-    p.add_argument("--processes-per-vehicle", type=int, default=2, choices=(1, 2, 3),
-                   help="2 (default): each vehicle's simulator half + FCU in one process and its companion in "
-                        "another, in lockstep over TCP; 3: the simulator half, the FCU and the companion each "
-                        "in its own; 1: all in one")
+    p.add_argument("--processes-per-vehicle", type=int, default=1, choices=(1, 2, 3),
+                   help="1 (default): each vehicle's simulator half, FCU and companion in one process (memory "
+                        "links); 3: each in its own, in lockstep over TCP (about 45 %% more wall time on two "
+                        "cores); 2: the simulator half + FCU in one, the companion in another")
     p.add_argument("--duration", type=float, help="stop every vehicle at this simulated time, landed or not "
                    "(default: the whole mission)")
+    p.add_argument("--listen-host", default="127.0.0.1", help="with --only vehicle:K:bridge, :fcu or :sim: the "
+                   "address its links listen on and that it prints (default 127.0.0.1)")
     p.add_argument("--links", help="with --only vehicle:K:companion: the three URLs the other parts printed "
                    "(vision, control, frames), comma-separated; with --only vehicle:K:fcu: the bridge part's HIL URL")
     p.add_argument("--out", required=True)
@@ -587,13 +591,14 @@ def cmd_mission(args) -> int:
         o = dataclasses.replace(o, ground_listen=args.ground if args.only == "ground" else o.ground_listen)
     out = Path(args.out)
     if args.only:
-        return run_part(args.only, out, o, args.ground, links=args.links)
+        return run_part(args.only, out, o, args.ground, links=args.links, listen_host=args.listen_host)
     s = run_mission(out, o)
     print(summary_line(s) + f": {args.out}")
     return 0 if not s.get("failures") and s.get("all_at_cao_poses") else 1
 
 
-def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, links: str | None = None) -> int:
+def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, links: str | None = None,
+             listen_host: str = "127.0.0.1") -> int:
     """One part of a mission (`--only`)."""
     from groundstation.link import parse_url
     if part == "ground":
@@ -614,8 +619,8 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, links: st
                                f"{', '.join(VEHICLE_ROLES)}")
         if not 1 <= k <= o.vehicles:
             raise MissionError(f"--only {part}: the mission has vehicles 1..{o.vehicles}")
-        if not o.ground:
-            ground_url = None                 # the baseline: no ground station
+        if not o.ground or role in ("sim", "bridge", "fcu"):
+            ground_url = None                 # the baseline (no ground station), or a part without a ground link
         else:
             parse_url(ground_url, listen=False)
         check_options(dataclasses.replace(o, ground_listen="tcpin:127.0.0.1:0"))
@@ -641,18 +646,18 @@ def run_part(part: str, out: Path, o: MissionOptions, ground_url: str, links: st
         set_render_threads(max(1, (os.cpu_count() or 1) // o.vehicles))
         if role == "fcu":
             from tools.mission_vehicle import run_fcu
-            run_fcu(job, urls[0], announce=lambda line: print(line, flush=True))
+            run_fcu(job, urls[0], announce=lambda line: print(line, flush=True), host=listen_host)
             print(f"mav{k} fcu: done: {out / f'mav{k}'}")
             return 0
         if role == "bridge":
             from tools.mission_vehicle import run_bridge
-            sm = run_bridge(job, announce=lambda line: print(line, flush=True))
+            sm = run_bridge(job, announce=lambda line: print(line, flush=True), host=listen_host)
             landed = not sm["vehicles"][0]["armed_at_end"]
             print(f"mav{k} bridge: {sm['sim_time_s']:.0f} s, {'landed' if landed else 'NOT landed'}: {out / f'mav{k}'}")
             return 0 if landed else 1
         if role == "sim":
             from tools.mission_vehicle import run_sim
-            sm = run_sim(job, announce=lambda line: print(line, flush=True))
+            sm = run_sim(job, announce=lambda line: print(line, flush=True), host=listen_host)
             landed = not sm["vehicles"][0]["armed_at_end"]
             print(f"mav{k} sim: {sm['sim_time_s']:.0f} s, {'landed' if landed else 'NOT landed'}: {out / f'mav{k}'}")
             return 0 if landed else 1

@@ -51,7 +51,7 @@ def time_limit_s(o, sched) -> float:
 class SimPart:
     """The simulator half and the FCU of mission vehicle `job.index`."""
 
-    def __init__(self, job, *, split: bool = False):
+    def __init__(self, job, *, split: bool = False, host: str = "127.0.0.1"):
         from autopilot.telemetry import ONBOARD_RATES_HZ
         from common.links import memory_pair, open_link
         from common.mavlink_io import MavEndpoint
@@ -88,14 +88,14 @@ class SimPart:
             return
         from bridge.camera_rig import frame_link_sink
         from common.framelink import FrameSender
-        links = [open_link("tcpin:127.0.0.1:0") for _ in range(3)]
+        links = [open_link(f"tcpin:{host}:0") for _ in range(3)]
         for link, name in zip(links[:2], ("vision node", "control node")):
             v.fcu.add_link(MavEndpoint(link, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True,
                            lockstep=True, name=f"companion {name}")
         self.frame_sender = FrameSender(links[2], lossless=True)
         v.cameras.add_sink(frame_link_sink(self.frame_sender, v.cameras))
         self.listen_links = links
-        self.urls = tuple(f"tcp:127.0.0.1:{link.local_address[1]}" for link in links)
+        self.urls = tuple(f"tcp:{host}:{link.local_address[1]}" for link in links)
 
     @property
     def t_us(self) -> int:
@@ -399,10 +399,10 @@ def run_together(job) -> dict:
 
 # --------------------------------------------------------------------------- two processes
 
-def run_sim(job, announce=print) -> dict:
-    """`--only vehicle:K:sim`: the simulator half and the FCU; `announce` gets the line with the
-    three URLs the companion connects to. Writes sim.json last; returns its summary."""
-    sp = SimPart(job, split=True)
+def run_sim(job, announce=print, host: str = "127.0.0.1") -> dict:
+    """`--only vehicle:K:sim`: the simulator half and the FCU, listening on `host`; `announce` gets
+    the line with the three URLs the companion connects to. Writes sim.json last; returns its summary."""
+    sp = SimPart(job, split=True, host=host)
     announce(f"vehicle {sp.sysid}: companion links on {' '.join(sp.urls)}")
     sp.wait_companion()
     t0 = time.monotonic()
@@ -423,7 +423,7 @@ class BridgePart:
     """The simulator half alone (tools.sim.Simulation with its autopilot in another process): the
     physics, the sensors, the cameras on a lossless frame link, the truth."""
 
-    def __init__(self, job):
+    def __init__(self, job, host: str = "127.0.0.1"):
         from bridge.camera_rig import frame_link_sink
         from common.framelink import FrameSender
         from common.links import open_link
@@ -438,13 +438,13 @@ class BridgePart:
             def _build_vehicle(self, i: int):
                 return super()._build_vehicle(k)
 
-        self.sim = sim = OneVehicle(self.sc, gcs_url=None, out_dir=job.out, speed=0, remote_autopilot=True)
+        self.sim = sim = OneVehicle(self.sc, gcs_url=None, out_dir=job.out, speed=0, remote_autopilot=host)
         self.v = v = sim.vehicles[0]
         self.step_us = 1_000_000 // self.sc.hil_rate_hz
-        self.frame_link = open_link("tcpin:127.0.0.1:0")
+        self.frame_link = open_link(f"tcpin:{host}:0")
         self.frame_sender = FrameSender(self.frame_link, lossless=True)
         v.cameras.add_sink(frame_link_sink(self.frame_sender, v.cameras))
-        self.urls = (sim.hil_url(v), f"tcp:127.0.0.1:{self.frame_link.local_address[1]}")
+        self.urls = (sim.hil_url(v), f"tcp:{host}:{self.frame_link.local_address[1]}")
 
     def run(self) -> None:
         sim, v = self.sim, self.v
@@ -488,7 +488,7 @@ class FcuPart:
     """The FCU alone, on the bridge part's HIL link: its GCS link, the scripted pilot (arm, take
     off) and the companion's two lockstep links."""
 
-    def __init__(self, job, hil_url: str):
+    def __init__(self, job, hil_url: str, host: str = "127.0.0.1"):
         import airframes
         from autopilot.telemetry import ONBOARD_RATES_HZ
         from common.links import open_link
@@ -522,11 +522,11 @@ class FcuPart:
 
         self.fcu, self.pilot = build_fcu(sc, af, k, self.sim_ep, gcs_url=o.gcs_url, state_root=None, tlog=tlog,
                                          clock=clock, on_pilot_message=on_pilot)
-        self.links = [open_link("tcpin:127.0.0.1:0") for _ in range(2)]
+        self.links = [open_link(f"tcpin:{host}:0") for _ in range(2)]
         for link, name in zip(self.links, ("vision node", "control node")):
             self.fcu.add_link(MavEndpoint(link, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True,
                               lockstep=True, name=f"companion {name}")
-        self.urls = tuple(f"tcp:127.0.0.1:{link.local_address[1]}" for link in self.links)
+        self.urls = tuple(f"tcp:{host}:{link.local_address[1]}" for link in self.links)
         self.flown = False
 
     def run(self) -> None:
@@ -575,10 +575,10 @@ class FcuPart:
         return path
 
 
-def run_bridge(job, announce=print) -> dict:
-    """`--only vehicle:K:bridge`: the simulator half; `announce` gets the line with its HIL and frame
-    URLs. Writes sim.json last; returns its summary."""
-    bp = BridgePart(job)
+def run_bridge(job, announce=print, host: str = "127.0.0.1") -> dict:
+    """`--only vehicle:K:bridge`: the simulator half, listening on `host`; `announce` gets the line
+    with its HIL and frame URLs. Writes sim.json last; returns its summary."""
+    bp = BridgePart(job, host)
     announce(f"vehicle {bp.sysid}: bridge on {bp.urls[0]} frames {bp.urls[1]}")
     t0 = time.monotonic()
     try:
@@ -586,13 +586,15 @@ def run_bridge(job, announce=print) -> dict:
     finally:
         bp.sim.wall_s = time.monotonic() - t0
         summary = bp.finish(job.out / "fcu.json")
-        _close_vehicle(job, bp.sim, bp.v, summary, companion_lost=bp.frame_sender.dropped > 0)
+        gates = summary.get("companion_links") or {}
+        _close_vehicle(job, bp.sim, bp.v, summary, companion_lost=any(g["state"] == "gone" for g in gates.values()))
     return summary
 
 
-def run_fcu(job, hil_url: str, announce=print) -> None:
-    """`--only vehicle:K:fcu`: the FCU; `announce` gets the line with the companion's two URLs."""
-    fp = FcuPart(job, hil_url)
+def run_fcu(job, hil_url: str, announce=print, host: str = "127.0.0.1") -> None:
+    """`--only vehicle:K:fcu`: the FCU, listening on `host`; `announce` gets the line with the
+    companion's two URLs."""
+    fp = FcuPart(job, hil_url, host)
     announce(f"vehicle {fp.sysid}: companion links on {' '.join(fp.urls)}")
     try:
         fp.run()

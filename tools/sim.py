@@ -112,11 +112,11 @@ def build_fcu(scenario: Scenario, airframe, index: int, sim_ep: MavEndpoint, *, 
 
 class Simulation:
     """`remote_autopilot`: the vehicles' FCUs run in other processes; each vehicle's HIL link
-    listens on TCP (bridge.ep.link.local_address) and every exchange waits for its answer."""
+    listens on TCP at that host (hil_url gives the URL) and every exchange waits for its answer."""
 
     def __init__(self, scenario: Scenario, *, gcs_url: str | None = "udpout:127.0.0.1:14550",
                  out_dir: Path | None = None, speed: float | None = None, state_root: Path | None = None,
-                 world: World | None = None, remote_autopilot: bool = False):
+                 world: World | None = None, remote_autopilot: str | None = None):
         self.scenario = scenario
         self.remote_autopilot = remote_autopilot
         self.autopilot_gone = False          # remote: an FCU closed its link (the run is over)
@@ -170,7 +170,7 @@ class Simulation:
             return w
 
         if self.remote_autopilot:
-            sim_end, fcu_end = open_link("tcpin:127.0.0.1:0"), None
+            sim_end, fcu_end = open_link(f"tcpin:{self.remote_autopilot}:0"), None
         else:
             sim_end, fcu_end = memory_pair(f"hil{sysid}")
         bridge_ep = MavEndpoint(sim_end, sysid=sysid, compid=51, tlog=tlog("hil.tlog"), clock_us=clock)
@@ -272,7 +272,7 @@ class Simulation:
 
     def hil_url(self, v: Vehicle) -> str:
         """Remote: the URL the vehicle's FCU connects to."""
-        return f"tcp:127.0.0.1:{v.bridge.ep.link.local_address[1]}"
+        return f"tcp:{self.remote_autopilot}:{v.bridge.ep.link.local_address[1]}"
 
     # ------------------------------------------------------------------ results
     def finish(self, extra: dict | None = None) -> dict:

@@ -40,7 +40,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="where the runs go (default: a temporary folder)")
     ap.add_argument("--baseline", action="store_true", help="also the mission without the ground station")
     ap.add_argument("--one-core", action="store_true", help="also with every process on one core")
-    ap.add_argument("--processes-per-vehicle", type=int, default=2, help="2 (default): sim half + FCU, companion; 1")
+    ap.add_argument("--processes-per-vehicle", type=int, default=1,
+                    help="1 (default): each vehicle in one process; 2: sim half + FCU, companion; 3: bridge, FCU, companion")
     a = ap.parse_args(argv)
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="sfly-bench-mission-"))
     o = MissionOptions(vehicles=a.vehicles, survey=a.survey, seed=a.seed, gcs_url=None,

@@ -233,4 +233,5 @@ def test_a_vehicle_flies_the_same_bytes_in_one_two_and_three_processes(tmp_path)
         sim = json.loads((outs[n] / "mav1" / "sim.json").read_text())
         links = sim["companion_links"]
         assert {x["state"] for x in links.values()} == {"locked"}, links
+        assert all(x["ticks"] > 150 * 12 for x in links.values()), links      # ~220 of the 1000 exchanges a second
     assert Path(outs[3] / "mav1" / "fcu.json").is_file()

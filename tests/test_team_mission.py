@@ -99,7 +99,7 @@ def mission(tmp_path_factory):
     out = root / "run"
     port = free_port()
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=10.0, hold_s=4.0,
-                       build_every_s=20.0, processes_per_vehicle=2)
+                       build_every_s=20.0)
     with namespaces() as ns:
         pre = ns["prefix"]("vehicle:1") if ns is not None else []
         gcs = subprocess.Popen(pre + [sys.executable, "-c", GCS_LISTENER, f"udpin:127.0.0.1:{port}",
@@ -129,20 +129,6 @@ def test_the_parts_ran_in_namespaces_of_their_own(mission):
     log = (out / "logs" / "ground.log").read_text()
     assert f"listening on tcp:{ns['ground_ip']}:" in log
     assert s["failures"] == {} and s["per_vehicle"]["mav1"]["localised"] >= 10
-
-
-def test_the_vehicle_and_its_companion_ran_as_processes_in_lockstep(mission):
-    """The vehicle's simulator half + FCU in one process, its companion in another (the fixture's
-    layout), kept on the same exchanges over TCP (common.lockstep)."""
-    out, s, _ = mission
-    sim = json.loads((out / "mav1" / "sim.json").read_text())
-    links = sim["companion_links"]
-    assert set(links) == {"vision", "control"}
-    for name, g in links.items():          # ticked at ~230 exchanges a second, every one answered
-        assert g["state"] == "locked" and g["ticks"] > 150 * s["sim_time_s"], (name, g)
-    assert sim["frame_link"]["sent"] > 0 and not sim["companion_lost"]
-    assert "companion links on tcp:127.0.0.1:" in (out / "logs" / "vehicle1sim.log").read_text()
-    assert (out / "logs" / "vehicle1companion.log").is_file()
 
 
 def test_the_mission_completes_with_every_vehicle_at_its_pose(mission):
@@ -260,7 +246,7 @@ def test_the_same_seed_flies_the_same_mission_on_a_busy_machine(mission, tmp_pat
     from conftest import free_port
     first, s1, _ = mission
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{free_port()}", map_time_s=10.0,
-                       hold_s=4.0, build_every_s=20.0, processes_per_vehicle=2)
+                       hold_s=4.0, build_every_s=20.0)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
         s2 = run_mission(tmp_path / "run", o)
@@ -306,5 +292,5 @@ def test_a_killed_companion_process_is_landed_by_its_fcu(tmp_path):
     comp_log = (out / "logs" / "vehicle1companion.log").read_text()
     assert "companion killed at t = 10.0" in comp_log
     truth = np.loadtxt(out / "mav1" / "groundtruth_local.tum")
-    assert truth[-1, 3] > -0.3 and -truth[:, 3].max() > 2.0              # it had flown, it is down
+    assert (-truth[:, 3]).max() > 2.0 and -truth[-1, 3] < 0.3              # it had flown, it is down
     assert s["failures"] == {}

@@ -161,7 +161,7 @@ def test_cli_with_symlinks(tmp_path):
             b.write(b"xyz")
             assert read_exactly(a, 3) == b"xyz"
         proc.terminate()
-        assert proc.wait(timeout=2.0) == 0
+        assert proc.wait(timeout=10.0) == 0            # (a bound, not a speed figure: the suite loads both cores)
         assert not any(os.path.lexists(n) for n in names)
     finally:
         if proc.poll() is None:

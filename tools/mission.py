@@ -4,10 +4,13 @@ them in one map and builds the 3-D map from their keyframes as they arrive, then
 CAO for surveillance; they fly there, hold, and land.
 
 Processes and links. Each vehicle is a process of its own (the simulator half, the FCU and the
-companion, joined inside it by encoded MAVLink as in every run), the ground station another;
-they are joined only by the ground link (groundstation.link, TCP), and each vehicle's FCU talks
-to a GCS on its own MAVLink link (`--gcs`, default udpout:127.0.0.1:14550, sysid 1..N: what
-QGroundControl, MAVSDK or MAVProxy on UDP 14550 sees).
+companion, joined inside it by encoded MAVLink as in every run), or with
+`--processes-per-vehicle 3` three (tools.mission_vehicle: the bridge, the FCU and the companion
+over the HIL link, the companion's MAVLink links and the frame link, kept in lockstep by
+common.lockstep), the ground station another; they are joined only by the ground link
+(groundstation.link, TCP), and each vehicle's FCU talks to a GCS on its own MAVLink link
+(`--gcs`, default udpout:127.0.0.1:14550, sysid 1..N: what QGroundControl, MAVSDK or MAVProxy on
+UDP 14550 sees).
 
 One clock. Each vehicle runs in lockstep on its own simulation clock; the clocks meet at the
 ground link: the ground station builds its maps over what was stamped before fixed simulation

@@ -188,16 +188,23 @@ def run_vehicle(job: VehicleJob) -> dict:
     return run_together(job)
 
 
-def _write_mission_frames(out: Path, nav, ground, truth: np.ndarray, offset: np.ndarray) -> None:
-    """The mission's frames in the run folder: groundtruth.tum in the world frame (the team's),
-    estimate.tum in the ground station's map frame; the first-local-frame versions beside them."""
+def write_world_truth(out: Path, truth: np.ndarray, offset: np.ndarray) -> None:
+    """groundtruth_local.tum (the vehicle's first local frame) and groundtruth.tum (the world frame:
+    the local truth moved by the vehicle's pad offset)."""
     from tools.recorder import write_tum
-    from tools.vision_flight import write_estimate_tum
     if len(truth):
         write_tum(out / "groundtruth_local.tum", truth)
         w = truth.copy()
         w[:, 1:4] += offset
         write_tum(out / "groundtruth.tum", w, "world frame: vehicle 1's local NED")
+
+
+def _write_mission_frames(out: Path, nav, ground, truth: np.ndarray, offset: np.ndarray) -> None:
+    """The mission's frames in the run folder: groundtruth.tum in the world frame (the team's),
+    estimate.tum in the ground station's map frame; the first-local-frame versions beside them."""
+    from tools.recorder import write_tum
+    from tools.vision_flight import write_estimate_tum
+    write_world_truth(out, truth, offset)
     write_estimate_tum(out / "estimate_local.tum", nav)
     rows = ground.map_rows() if ground is not None and ground.T_map_local is not None else np.zeros((0, 8))
     write_tum(out / "estimate.tum", rows, "the ground station's map frame (NED)")

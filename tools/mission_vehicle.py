@@ -328,8 +328,8 @@ class CompanionPart:
         return results
 
     def pad_offset(self) -> tuple[float, float, float]:
-        sc = _mission()._vehicle_scenario(self.o, self.job.index)
-        return (0.0, sc.spacing_m * self.job.index, 0.0)
+        from tools.sim import vehicle_home
+        return vehicle_home(_mission()._vehicle_scenario(self.o, self.job.index), self.job.index)[0]
 
     def write(self, truth: np.ndarray, results: dict) -> None:
         from tools.fly import _write_vision, write_reference_tum
@@ -612,19 +612,11 @@ def _close_vehicle(job, sim, v, summary: dict, companion_lost: bool) -> None:
     if comp.is_file():                   # the companion was killed: the vehicle's figures are what is left
         r = json.loads(comp.read_text())
         r["wall_time_s"] = sim.wall_s
-        offset = [0.0, sim.scenario.spacing_m * job.index, 0.0]
+        from tools.sim import vehicle_home
+        offset = list(vehicle_home(sim.scenario, job.index)[0])
         r["pad_offset_ned_m"] = offset
-        _write_truth(job.out, truth, np.asarray(offset))
+        m.write_world_truth(job.out, truth, np.asarray(offset))
         _finish_results(r, summary, job.out)
-
-
-def _write_truth(out: Path, truth: np.ndarray, offset: np.ndarray) -> None:
-    from tools.recorder import write_tum
-    if len(truth):
-        write_tum(out / "groundtruth_local.tum", truth)
-        w = truth.copy()
-        w[:, 1:4] += offset
-        write_tum(out / "groundtruth.tum", w, "world frame: vehicle 1's local NED")
 
 
 def run_companion(job, urls: tuple[str, str, str], sim_wait_s: float = 300.0) -> dict:

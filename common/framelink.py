@@ -97,7 +97,6 @@ class FrameSender:
         # queue is bounded by the lockstep; frames are dropped only once its reader has gone
         self.lossless = lossless
         self._max = max_queued
-        self._was_up = False
         self._partial = b""
         self.sent = 0
         self.dropped = 0
@@ -133,14 +132,11 @@ class FrameSender:
 
     def flush(self) -> None:
         """Hand whole frames to the link while it takes them; links buffer and count their own drops."""
-        if self.lossless:
-            up = self.link.connected
-            self._was_up |= up
-            if not up:
-                if self._was_up:                           # the reader has gone: nobody to keep them for
-                    self.dropped += len(self._queue)
-                    self._queue.clear()
-                return
+        if self.lossless and not self.link.connected:
+            if self.link.peer_left:                        # the reader has gone: nobody to keep them for
+                self.dropped += len(self._queue)
+                self._queue.clear()
+            return                                         # (not yet come: the frames wait for it)
         if hasattr(self.link, "flush_pending") and not self.link.flush_pending():
             return                                         # the previous frame is still going out
         while self._queue:

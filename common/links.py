@@ -78,6 +78,8 @@ class Link(Protocol):
     def uncork(self) -> None: ...
     @property
     def connected(self) -> bool: ...
+    @property
+    def peer_left(self) -> bool: ...
     def close(self) -> None: ...
 
 
@@ -181,6 +183,7 @@ class _LinkBase:
         self._closed = False
         self._last_drop_warning = -1e9
         self._dropped_since_warning = 0
+        self._was_up = False
 
     def _drop(self, nbytes: int, why: str) -> None:
         self.tx_dropped_bytes += nbytes
@@ -197,6 +200,15 @@ class _LinkBase:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def peer_left(self) -> bool:
+        """True when the link had a peer (was seen connected) and has none now: the question a
+        lockstep end asks of a partner that stopped answering. A server link that accepts a new
+        peer is no longer left."""
+        up = self.connected
+        self._was_up |= up
+        return self._was_up and not up
 
     def cork(self) -> None:
         """Hold writes until uncork() (stream links: one send for a burst of small messages)."""
@@ -385,6 +397,11 @@ class _StreamLink(_LinkBase):
         return None, False, RETRY_INTERVAL_S
 
     # -- shared behaviour
+    def _live(self) -> bool:
+        ok = self._ensure()
+        self._was_up |= ok                     # peer_left: it had one
+        return ok
+
     def _broken(self, why: str) -> None:
         if self._txq:
             self._drop(len(self._txq), why)
@@ -411,13 +428,13 @@ class _StreamLink(_LinkBase):
     @property
     def connected(self) -> bool:
         with self._lock:
-            return not self._closed and self._ensure()
+            return not self._closed and self._live()
 
     def write(self, data: bytes) -> None:
         if not data:
             return
         with self._lock:
-            if self._closed or not self._ensure():
+            if self._closed or not self._live():
                 self._drop(len(data), "closed" if self._closed else "not connected")
                 return
             if self._txq and not self._corked and not self._flush():
@@ -436,12 +453,12 @@ class _StreamLink(_LinkBase):
     def uncork(self) -> None:
         with self._lock:
             self._corked = False
-            if self._txq and not self._closed and self._ensure():
+            if self._txq and not self._closed and self._live():
                 self._flush()
 
     def read(self) -> bytes:
         with self._lock:
-            if self._closed or not self._ensure():
+            if self._closed or not self._live():
                 return b""
             if self._txq and not self._corked and not self._flush():
                 return b""
@@ -469,7 +486,7 @@ class _StreamLink(_LinkBase):
     def flush_pending(self) -> bool:
         """Push queued output without reading; True when nothing is left waiting."""
         with self._lock:
-            if self._closed or not self._ensure():
+            if self._closed or not self._live():
                 return False
             return not self._txq or (self._flush() and not self._txq)
 
@@ -477,7 +494,7 @@ class _StreamLink(_LinkBase):
         with self._lock:
             if self._closed:
                 return None
-            self._ensure()
+            self._live()
             fd = self._active_fd()
             if fd is not None:
                 return fd
@@ -490,7 +507,7 @@ class _StreamLink(_LinkBase):
             with self._lock:
                 if self._closed:
                     return False
-                up = self._ensure()
+                up = self._live()
                 fd = self._active_fd() if up else None
                 if not up:
                     wait_fd, for_write, max_wait_s = self._waitable()

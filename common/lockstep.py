@@ -52,7 +52,7 @@ class FcuGate:
         self.tx_at_tick = 0                 # ep.tx_messages after the last tick (what the FCU sent since)
         self.ticks = 0
         self.state = "joining"              # joining, locked, gone
-        self.waits = 0                      # exchanges that waited for the companion
+        self.waits = 0                      # exchanges whose ready had not come when they began
         self.wait_s = 0.0                   # wall time spent waiting
         self._t0 = time.monotonic()
 
@@ -76,6 +76,7 @@ class FcuGate:
             return out
         w0 = time.monotonic()
         said = w0
+        waited = False
         while True:
             out = []
             while self._held:
@@ -86,7 +87,7 @@ class FcuGate:
                         if self.state == "joining":
                             self.state = "locked"
                             log.info("%s on %s: in lockstep from t = %.3f s", self.name, self.ep.link.url, t_us * 1e-6)
-                        self._account(w0)
+                        self._account(w0, waited)
                         return out
                     continue                      # a stale or foreign TIMESYNC: not ours to act on
                 out.append(m)
@@ -95,25 +96,25 @@ class FcuGate:
             if self.state == "joining" and now - self._t0 > self.join_timeout_s:
                 log.error("%s: nobody on %s after %.0f s: flying without it", self.name, self.ep.link.url,
                           self.join_timeout_s)
-                return self._leave(w0)
+                return self._leave(w0, waited)
             if self.state == "locked" and not self.ep.link.connected:
                 log.warning("%s on %s gone at t = %.3f s: the FCU goes on without it", self.name,
                             self.ep.link.url, t_us * 1e-6)
-                return self._leave(w0)
+                return self._leave(w0, waited)
             if now - said >= WAIT_REPORT_S:
                 log.info("%s: waiting for it for %.0f s at t = %.3f s", self.name, now - w0, t_us * 1e-6)
                 said = now
+            waited = True
             self.ep.wait(0.05)
             self._held.extend(self.ep.receive())
 
-    def _account(self, w0: float) -> None:
-        dt = time.monotonic() - w0
-        self.wait_s += dt
-        self.waits += dt > 0.0
+    def _account(self, w0: float, waited: bool) -> None:
+        self.wait_s += time.monotonic() - w0
+        self.waits += waited
 
-    def _leave(self, w0: float) -> list:
+    def _leave(self, w0: float, waited: bool) -> list:
         self.state = "gone"
-        self._account(w0)
+        self._account(w0, waited)
         out = [m for m in self._held if not is_marker(m)]
         self._held.clear()
         return out
@@ -145,7 +146,6 @@ class CompanionEnd:
         self._held: deque = deque()
         self._released: list = []
         self.tick_ns: int | None = None       # the tick reached and not yet answered
-        self.was_up = False
 
     # the nodes' view: an endpoint
     @property
@@ -184,9 +184,7 @@ class CompanionEnd:
 
     @property
     def gone(self) -> bool:
-        up = self.ep.link.connected
-        self.was_up |= up
-        return self.was_up and not up
+        return self.ep.link.peer_left
 
     def ready(self) -> None:
         """Answer the tick reached: everything for it has been sent."""
@@ -209,7 +207,6 @@ class LockstepFrames:
         self._got = [0] * len(self.specs)          # frames received, per camera
         self._waiting: deque = deque()             # (camera id, index, frame) not yet released
         self._released: list = []
-        self.was_up = False
 
     def poll(self) -> None:
         for f in self.receiver.receive():
@@ -238,9 +235,7 @@ class LockstepFrames:
 
     @property
     def gone(self) -> bool:
-        up = self.receiver.link.connected
-        self.was_up |= up
-        return self.was_up and not up
+        return self.receiver.link.peer_left
 
 
 class CompanionSync:

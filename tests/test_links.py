@@ -259,6 +259,23 @@ def test_tcpin_accepts_next_client_after_one_drops():
             second.close()
 
 
+def test_peer_left_only_once_a_peer_was_there_and_went():
+    """The lockstep's question: not before anyone came, not while connected, yes once it left
+    (whether or not the link was asked while the peer was there: reads and writes note it)."""
+    with open_link("tcpin:127.0.0.1:0") as server:
+        assert not server.peer_left                         # nobody yet: still waiting, not left
+        client = open_link(f"tcp:127.0.0.1:{server.local_address[1]}")
+        client.write(b"hi")
+        assert read_exactly(server, 2) == b"hi"
+        assert not server.peer_left and not client.peer_left
+        client.close()
+        assert wait_until(lambda: (server.read(), server.peer_left)[1], 3.0)
+    a, b = memory_pair("left")
+    assert not a.peer_left
+    b.close()
+    assert a.peer_left
+
+
 def test_tcp_client_reconnects_after_server_restart():
     server = open_link("tcpin:127.0.0.1:0")
     port = server.local_address[1]

@@ -280,7 +280,8 @@ def test_mavproxy_connects_and_fetches_every_parameter(udp_port, tmp_path):
     mavproxy = shutil.which("mavproxy.py", path=os.path.dirname(_sys.executable))
     if mavproxy is None:
         pytest.skip("MAVProxy not installed (pip install MAVProxy)")
-    sim = Proc(["sim", "--gcs", f"udpout:127.0.0.1:{udp_port}", "--state-root", "none", "--duration", "120"])
+    sim = Proc(["sim", "--gcs", f"udpout:127.0.0.1:{udp_port}", "--state-root", "none", "--duration", "120",
+                "--fly-plan"])
     mp = subprocess.Popen([mavproxy, f"--master=udpin:127.0.0.1:{udp_port}", "--non-interactive", "--nowait",
                            "--cmd=param fetch"], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True)
@@ -305,6 +306,39 @@ def test_mavproxy_connects_and_fetches_every_parameter(udp_port, tmp_path):
     text = "".join(got)
     assert want in text, text[-2000:]
     assert "Takeoff to 2.0 m" in text or "Armed" in text              # STATUSTEXT shown as "AP: ..."
+
+
+def test_with_a_gcs_the_vehicle_waits_disarmed_until_the_gcs_arms_it(udp_port):
+    """As PX4 SITL: `sfly sim --gcs URL` without a scenario plan flies nothing by itself (the
+    built-in plan would arm at 1 s and take off at 1.5 s); a GCS (pymavlink) arms it."""
+    from pymavlink import mavutil
+    sim = Proc(["sim", "--gcs", f"udpout:127.0.0.1:{udp_port}", "--state-root", "none", "--duration", "60"])
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255)
+    armed_bit = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    try:
+        beats, deadline = [], time.monotonic() + 60
+        while len(beats) < 4 and time.monotonic() < deadline:    # 4 s of simulated time at real speed
+            m = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+            if m is not None and m.get_srcSystem() == 1 and m.get_srcComponent() == 1:
+                beats.append(m.base_mode & armed_bit)
+        assert len(beats) == 4 and not any(beats), beats
+        ack, armed, deadline = None, False, time.monotonic() + 30
+        while not (ack is not None and armed) and time.monotonic() < deadline:
+            if ack is None:
+                gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            m = gcs.recv_match(type=["COMMAND_ACK", "HEARTBEAT"], blocking=True, timeout=1.0)
+            if m is None or m.get_srcSystem() != 1:
+                continue
+            if m.get_type() == "COMMAND_ACK" and m.command == mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                ack = m.result
+            elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                armed |= bool(m.base_mode & armed_bit)
+        assert ack == mavutil.mavlink.MAV_RESULT_ACCEPTED and armed, (ack, armed)
+    finally:
+        gcs.close()
+        sim.stop()
+    out = sim.p.stdout.read()
+    assert "waiting for a GCS on udpout:127.0.0.1:" in out and "--fly-plan" in out, out
 
 
 def test_an_autopilot_started_before_the_bridge_over_udp_still_meets_it(udp_port, tmp_path):

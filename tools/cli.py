@@ -62,11 +62,25 @@ def _load_scenario(args):
     return sc
 
 
+def _scenario_sets(path, key: str) -> bool:
+    """Whether the scenario file (already loaded and checked by _load_scenario) sets `key`."""
+    if path is None:
+        return False
+    import tomllib
+    return key in tomllib.loads(Path(path).read_text())
+
+
 # --------------------------------------------------------------------------- sim
 def cmd_sim(args) -> int:
     from tools.sim import Simulation
 
     sc = _load_scenario(args)
+    if args.gcs not in (None, "none") and not args.fly_plan and not _scenario_sets(args.scenario, "plan"):
+        # as PX4 SITL: with a GCS the vehicle waits on the ground, disarmed, for what the GCS commands
+        import dataclasses
+        sc = dataclasses.replace(sc, plan=())
+        print(f"waiting for a GCS on {args.gcs}: the vehicles stay disarmed until commanded "
+              f"(--fly-plan flies the built-in plan)", flush=True)
     duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     out = Path(args.out) if args.out else None
     sim = Simulation(sc, gcs_url=args.gcs, out_dir=out, speed=args.speed, state_root=_state_root(args))
@@ -331,7 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("sim", help="run N vehicles (bridge + autopilot each) in one process")
     s.add_argument("--vehicles", type=int, help="number of vehicles (sysid 1..N)")
     s.add_argument("--speed", type=float, help="1 = real time, 0 = as fast as possible (default 1 with a GCS)")
-    s.add_argument("--gcs", default="none", help="GCS link URL, e.g. udpout:127.0.0.1:14550 (default none)")
+    s.add_argument("--gcs", default="none", help="GCS link URL, e.g. udpout:127.0.0.1:14550 (default none); with a "
+                   "GCS and no scenario plan the vehicles wait on the ground, disarmed, for its commands")
+    s.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan even with a GCS (the built-in "
+                   "one: arm at 1 s, take off to 2 m, land at 38 s); without a GCS it is always flown")
     s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's, else until stopped)")
     s.add_argument("--scenario", help="scenario TOML file")
     s.add_argument("--seed", type=int, help="override the scenario's seed")

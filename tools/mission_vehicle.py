@@ -52,9 +52,6 @@ class SimPart:
     """The simulator half and the FCU of mission vehicle `job.index`."""
 
     def __init__(self, job, *, split: bool = False, host: str = "127.0.0.1"):
-        from autopilot.telemetry import ONBOARD_RATES_HZ
-        from common.links import memory_pair, open_link
-        from common.mavlink_io import MavEndpoint
         from tools.sim import Simulation
         m = _mission()
         o, k = job.options, job.index
@@ -71,23 +68,40 @@ class SimPart:
                 return super()._build_vehicle(k)
 
         self.sim = sim = OneVehicle(self.sc, gcs_url=o.gcs_url, out_dir=job.out, speed=0)
-        self.v = v = sim.vehicles[0]
+        self.v = sim.vehicles[0]
         self.step_us = 1_000_000 // self.sc.hil_rate_hz
         self.flown = False
         self.companion_stopped = False          # one process: the companion's stop fault
         self.frame_sender = None
-        if not split:
-            a, b = memory_pair("vision")
-            c, d = memory_pair("companion")
-            self._fcu_eps = [MavEndpoint(b, sysid=self.sysid, compid=1), MavEndpoint(d, sysid=self.sysid, compid=1)]
-            for ep in self._fcu_eps:
-                v.fcu.add_link(ep, ONBOARD_RATES_HZ, internal=True)
-            self._tx = 0
-            self.companion_links = (a, c)
-            self.urls = None
-            return
+        if split:
+            self._listen(host)
+        else:
+            self._in_memory()
+
+    def _in_memory(self) -> None:
+        """One process: the companion's two MAVLink links as memory pairs (its ends in
+        companion_links); the frames go by the rig's in-process queue."""
+        from autopilot.telemetry import ONBOARD_RATES_HZ
+        from common.links import memory_pair
+        from common.mavlink_io import MavEndpoint
+        a, b = memory_pair("vision")
+        c, d = memory_pair("companion")
+        self._fcu_eps = [MavEndpoint(b, sysid=self.sysid, compid=1), MavEndpoint(d, sysid=self.sysid, compid=1)]
+        for ep in self._fcu_eps:
+            self.v.fcu.add_link(ep, ONBOARD_RATES_HZ, internal=True)
+        self._tx = 0
+        self.companion_links = (a, c)
+        self.urls = None
+
+    def _listen(self, host: str) -> None:
+        """Two processes: the companion's links (vision, control, frames) as TCP listeners on
+        `host`, the two MAVLink ones in lockstep, the frames lossless."""
+        from autopilot.telemetry import ONBOARD_RATES_HZ
         from bridge.camera_rig import frame_link_sink
         from common.framelink import FrameSender
+        from common.links import open_link
+        from common.mavlink_io import MavEndpoint
+        v = self.v
         links = [open_link(f"tcpin:{host}:0") for _ in range(3)]
         for link, name in zip(links[:2], ("vision node", "control node")):
             v.fcu.add_link(MavEndpoint(link, sysid=self.sysid, compid=1), ONBOARD_RATES_HZ, internal=True,
@@ -536,7 +550,6 @@ class FcuPart:
             if time.monotonic() > t_end:
                 raise _mission().MissionError(f"mav{self.sysid}: no companion on {' '.join(self.urls)} after 120 s")
             time.sleep(0.005)
-        was_up = False
         while True:
             t_next = 0 if fcu.t_us < 0 else fcu.t_us + self.step_us
             self.flown |= not fcu.commander.landed
@@ -545,11 +558,9 @@ class FcuPart:
             while True:                          # the next exchange
                 if ep.wait(0.05) and fcu.spin():
                     break
-                up = ep.link.connected
-                if was_up and not up:
+                if ep.link.peer_left:
                     log.warning("mav%d: the bridge closed the HIL link at t = %.3f s", self.sysid, fcu.t_us * 1e-6)
                     return
-                was_up |= up
                 if not ep.wait(0.0):
                     fcu.spin()                   # the GCS link, while the bridge is silent
             pilot.spin()

@@ -260,13 +260,10 @@ class Simulation:
     def _await_autopilot(self, v: Vehicle) -> bool:
         """Remote: wait for this exchange's answer; False once the FCU has closed its link."""
         ep = v.bridge.ep
-        was_up = ep.link.connected
         while not v.bridge.collect():
-            up = ep.link.connected
-            if was_up and not up:
+            if ep.link.peer_left:
                 log.info("vehicle %d: the autopilot closed the HIL link at t = %.3f s", v.sysid, self.t_us * 1e-6)
                 return False
-            was_up |= up
             ep.wait(0.05)
         return True
 

@@ -198,6 +198,11 @@ class EkfConfig:
     p_ic_walk: float = 0.0                  # m/sqrt(s)
     q_ic_walk: float = 0.0                  # rad/sqrt(s)
     vision_tilt_walk: float = 0.0           # rad/sqrt(s)
+    # the VO's world moves when its scene's depth changes (a monocular VO climbing triangulates new
+    # points at a new depth on poses that carry its scale and tilt errors): a random walk in the
+    # log of the depth, update_pose(depth_step=|ln(d_new / d_old)|) at each keyframe; 0 = none
+    depth_walk_scale: float = 0.0           # relative scale per sqrt(|d ln depth|)
+    depth_walk_tilt_rad: float = 0.0        # rad per sqrt(|d ln depth|)
     # VO noise when the pose comes without a covariance
     sigma_vo_p: float = 0.01                # VO units
     sigma_vo_q_rad: float = 0.01
@@ -379,7 +384,7 @@ class VisualInertialEkf:
         self._buf = _StateBuffer(cfg.buffer_len)
         self._aligner = _StaticAligner(cfg.align_samples, cfg.align_accel_tol_mps2, cfg.align_gyro_tol_rps)
         self._u = np.zeros(6)              # the newest IMU sample
-        self._pending: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pending: list[tuple] = []                 # (t, z_p, z_q, Rm, model, depth_step) ahead of the IMU
         self._last_meas_ns: int | None = None
         self._last_world_ns: int | None = None     # the last absolute pose (update_world_pose) applied
         self._meas_snapshot: tuple | None = None    # (t, x, P, u) at the last pose, if between IMU samples
@@ -585,10 +590,12 @@ class VisualInertialEkf:
         return self._qd
 
     # ------------------------------------------------------------------ the VO pose
-    def update_pose(self, t_ns: int, p_v_c, q_v_c, R=None) -> UpdateStatus:
+    def update_pose(self, t_ns: int, p_v_c, q_v_c, R=None, depth_step: float = 0.0) -> UpdateStatus:
         """A VO pose stamped at its image's time: camera centre p_v_c (VO units) and q_v_c
         (camera -> vision world) in the VO's world; R = 6x6 covariance over (position, VO units;
-        attitude, rad in the camera frame), default from the configuration."""
+        attitude, rad in the camera frame), default from the configuration. `depth_step`: how far
+        the VO's scene depth moved (|d ln depth|) with a keyframe this pose made: its world may
+        have stepped with it (depth_walk_scale, depth_walk_tilt_rad)."""
         z_p = np.asarray(p_v_c, dtype=float).reshape(3)
         z_q = np.asarray(q_v_c, dtype=float).reshape(4)
         Rm = self._R_default if R is None else np.asarray(R, dtype=float)
@@ -603,9 +610,9 @@ class VisualInertialEkf:
             return UpdateStatus.UNINITIALISED
         if t > self.t_ns:
             self.health.deferred += 1
-            self._pending.append((t, z_p, z_q, Rm))
+            self._pending.append((t, z_p, z_q, Rm, "vo", depth_step))
             return UpdateStatus.DEFERRED
-        return self._apply(t, z_p, z_q, Rm)
+        return self._apply(t, z_p, z_q, Rm, depth_step=depth_step)
 
     def state_at(self, t_ns: int) -> np.ndarray | None:
         """The nominal state (28) of the delay buffer's newest IMU sample at or before t_ns; None if
@@ -656,7 +663,7 @@ class VisualInertialEkf:
         Rm[3:, 3:] += np.eye(3) * (motion_sigma_rps * dt) ** 2
         return self._apply(t_m, p_new, dcm_to_quat(R_new), Rm, model="world")
 
-    def _apply(self, t: int, z_p, z_q, Rm, model: str = "vo") -> UpdateStatus:
+    def _apply(self, t: int, z_p, z_q, Rm, model: str = "vo", depth_step: float = 0.0) -> UpdateStatus:
         if self._last_meas_ns is not None and (t < self._last_meas_ns or (t == self._last_meas_ns and model == "vo")):
             self.health.out_of_order += 1
             return UpdateStatus.OUT_OF_ORDER
@@ -706,6 +713,8 @@ class VisualInertialEkf:
             status = UpdateStatus.ANCHORED
         else:
             self.health.updates += 1
+            if depth_step > 0.0:
+                P = self._depth_step(x, P, depth_step)
             self.x_prior, self.P_prior = x.copy(), P.copy()
             result = self._correct(x, P, z_p, z_q, Rm)
             if result is None:
@@ -740,6 +749,19 @@ class VisualInertialEkf:
                 buf.x[sb], buf.P[sb] = x, P
         self.x, self.P = x.copy(), P.copy()
         return status
+
+    def _depth_step(self, x, P, step: float) -> np.ndarray:
+        """The covariance with the walk of the VO's scale and tilt over a change `step` of the log
+        of its scene depth (free states only; a fixed state stays exactly as it is)."""
+        cfg = self.cfg
+        if cfg.depth_walk_scale <= 0.0 and cfg.depth_walk_tilt_rad <= 0.0:
+            return P
+        P = P.copy()
+        if self._free[E_L]:
+            P[E_L, E_L] += (cfg.depth_walk_scale * x[X_L]) ** 2 * step
+        if self._free[E_THVW].all():
+            P[E_THVW, E_THVW] += np.eye(2) * cfg.depth_walk_tilt_rad ** 2 * step
+        return P
 
     def _healthy(self, x, P) -> bool:
         d = np.diag(P)

@@ -100,16 +100,26 @@ class VisionNavConfig:
             raise VisionNavError(f"imu_rate_hz {self.imu_rate_hz}: the filter needs at least 200 Hz")
 
 
+# the walk of the VO's scale and tilt with the log of its scene depth (EkfConfig.depth_walk_*): in
+# the mission's climb from 3 to 4.6 m (d ln depth 0.43) the VO's attitude moved 1 deg from the
+# filter's and its scale some 5 %
+DEPTH_WALK_SCALE = 0.04
+DEPTH_WALK_TILT_DEG = 0.75
+
+
 def default_ekf_config(camera: CameraSpec, lat_deg: float = 47.397742, **kw) -> EkfConfig:
     """The filter for the live loop: the camera's calibrated extrinsics (lever arm fixed: the
     motion of normal flight hardly observes it along the optical axis), the Earth's rate at the
-    latitude, slow random walks of the vision states (the VO's scale and the tilt of its world
-    drift as keyframes are added)."""
+    latitude, slow random walks of the vision states in time, and a walk of them with the log of
+    the VO's scene depth at each keyframe (a monocular VO climbing moves its scale and the tilt of
+    its world: without it, in the mission's climb 15 poses in a row failed the gate and every
+    vehicle's filter reset)."""
     T = np.asarray(camera.T_body_camera, dtype=float)
     phi = math.radians(lat_deg)
     base = dict(p_ic0=tuple(T[:3, 3]), q_ic0=tuple(dcm_to_quat(T[:3, :3])), sigma_p_ic0_m=0.005,
                 sigma_q_ic0_rad=math.radians(1.0), scale0=1.0, sigma_scale0=0.2, scale_walk=0.001,
-                vision_tilt_walk=math.radians(0.02), fixed=frozenset({"p_ic"}),
+                vision_tilt_walk=math.radians(0.02), depth_walk_scale=DEPTH_WALK_SCALE,
+                depth_walk_tilt_rad=math.radians(DEPTH_WALK_TILT_DEG), fixed=frozenset({"p_ic"}),
                 earth_rate_ned_rps=(EARTH_RATE_RPS * math.cos(phi), 0.0, -EARTH_RATE_RPS * math.sin(phi)))
     base.update(kw)
     return EkfConfig(**base)
@@ -239,7 +249,8 @@ class VisionNavNode:
         self._align = deque(maxlen=n_align)               # (t_ns, gyro, accel)
         self._next_align_ns = 0
         self._frames: deque[CameraFrame] = deque()
-        self._poses: deque = deque()                      # (due_ns, stamp_ns, p, q, R)
+        self._poses: deque = deque()                      # (due_ns, stamp_ns, p, q, R, depth_step)
+        self._kf_depth: float | None = None               # the VO's scene depth at its last keyframe (its units)
         self._last_aid_ns: int | None = None
         self._due = Every(cfg.odometry_rate_hz)
         self._streaming = False
@@ -381,6 +392,8 @@ class VisionNavNode:
         st.vo_states[res.state.value] = st.vo_states.get(res.state.value, 0) + 1
         st.vo_losses = self.vo.losses
         p_m = None
+        if res.state not in (VoState.TRACKING, VoState.RELOCALISED):
+            self._kf_depth = None                          # a new VO map comes in units of its own
         if res.T_wc is not None and res.state in (VoState.TRACKING, VoState.RELOCALISED):
             if self.metres_per_unit is None:
                 self._prescale()
@@ -389,7 +402,7 @@ class VisionNavNode:
             if R is not None:
                 R = self._noise(R, res)
             due_ns = self.t_us * 1000 + int(round(self.cfg.vo_latency_s * 1e9))
-            self._poses.append((due_ns, res.t_ns, p, q, R))
+            self._poses.append((due_ns, res.t_ns, p, q, R, self._depth_step(res)))
             if st.first_pose_s is None:
                 st.first_pose_s = res.t_ns * 1e-9
         self.vo_rows.append((res.t_ns * 1e-9, res.state.value, res.inliers, p_m))
@@ -431,6 +444,18 @@ class VisionNavNode:
         s = (t_ns - ta) / (tb - ta) if tb > ta else 1.0
         return (1 - s) * pa + s * pb
 
+    def _depth_step(self, res: VoResult) -> float:
+        """|d ln depth| of the VO's scene from its previous keyframe to the one `res` made (0 for
+        other frames, and for the first keyframe of a VO map): what the filter's vision states
+        walk by."""
+        if not res.keyframe:
+            return 0.0
+        d, prev = self.vo.scene_depth, self._kf_depth
+        self._kf_depth = d
+        if prev is None or not (d > 0.0 and prev > 0.0):
+            return 0.0
+        return abs(math.log(d / prev))
+
     def _noise(self, R: np.ndarray, res: VoResult) -> np.ndarray:
         cfg = self.cfg
         R = R * cfg.vo_cov_inflation
@@ -444,9 +469,9 @@ class VisionNavNode:
         """VO poses whose processing time has passed, to the filter (applied at their stamps)."""
         ekf = self.ekf
         while self._poses and self._poses[0][0] <= t_ns:
-            _, stamp, p, q, R = self._poses.popleft()
+            _, stamp, p, q, R, step = self._poses.popleft()
             w0 = time.perf_counter()
-            status = ekf.update_pose(stamp, p, q, R)
+            status = ekf.update_pose(stamp, p, q, R, depth_step=step)
             self.stats.update_wall_s.append(time.perf_counter() - w0)
             self.stats.updates[status.value] = self.stats.updates.get(status.value, 0) + 1
             if status in (UpdateStatus.ACCEPTED, UpdateStatus.ANCHORED):

@@ -135,3 +135,17 @@ def pytest_collection_modifyitems(items):
         if SHARED_RECORDINGS & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.timeout(TEAM_RECORDING_TIMEOUT_S + 300))
             item.add_marker(pytest.mark.xdist_group("team_recording"))
+
+
+def pytest_runtest_logreport(report):
+    """SFLY_TEST_TIMES=FILE: one JSON line per test phase (worker, test, phase, start, seconds), to
+    see how the suite's time falls on the workers (tools/bench/suite_balance.py reads it)."""
+    import json
+    import os
+    path = os.environ.get("SFLY_TEST_TIMES")
+    if not path:
+        return
+    row = {"worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "test": report.nodeid, "phase": report.when,
+           "start": round(getattr(report, "start", 0.0), 3), "s": round(report.duration, 3), "outcome": report.outcome}
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")

@@ -428,3 +428,29 @@ def test_a_change_of_world_moves_the_estimate_and_nothing_else(flight):
     T[0:3, 0:3] = T[3:6, 3:6] = R
     T[22:24, 22:24] = R[:2, :2]
     assert np.allclose(b.P, T @ a.P @ T.T, atol=1e-10)
+
+
+def test_a_change_of_scene_depth_widens_the_vision_scale_and_tilt_before_its_correction(flight):
+    """The VO's world walks with the log of its scene depth (a monocular VO climbing): a pose with
+    depth_step s gets s times the configured variance of scale (relative) and tilt on its prior
+    covariance, and nothing else; a fixed scale gets none; depth_step 0 is the plain update."""
+    import copy
+    from companion.ekf import E_THVW
+    walk = dict(depth_walk_scale=0.02, depth_walk_tilt_rad=math.radians(0.5))
+    for fixed in (frozenset(), frozenset({"scale"})):
+        run, _ = _run(flight, 16, cfg_kw=dict(walk, fixed=fixed), t_end_s=12.0)
+        a = run.ekf
+        b, c = copy.deepcopy(a), copy.deepcopy(a)
+        _, poses = _vo(flight, 16)
+        pose = next(p for p in poses if a._last_meas_ns < p.t_ns <= a.t_ns)
+        assert a.update_pose(pose.t_ns, pose.p_v_c, pose.q_v_c, depth_step=0.4) is UpdateStatus.ACCEPTED
+        assert b.update_pose(pose.t_ns, pose.p_v_c, pose.q_v_c) is UpdateStatus.ACCEPTED
+        assert c.update_pose(pose.t_ns, pose.p_v_c, pose.q_v_c, depth_step=0.0) is UpdateStatus.ACCEPTED
+        assert np.array_equal(b.x, c.x) and np.array_equal(b.P, c.P)
+        d = a.P_prior - b.P_prior
+        want = np.zeros_like(d)
+        if not fixed:
+            want[E_L, E_L] = (0.02 * b.x_prior[16]) ** 2 * 0.4
+        want[E_THVW, E_THVW] = np.eye(2) * math.radians(0.5) ** 2 * 0.4
+        assert np.allclose(d, want, rtol=1e-9, atol=1e-15), np.argwhere(~np.isclose(d, want, atol=1e-15))
+        assert not np.allclose(a.x, b.x)                     # the wider prior moved the correction

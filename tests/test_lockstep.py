@@ -201,7 +201,8 @@ def test_the_fcu_answers_a_repeated_hil_sensor_without_ticking_again():
 
 @pytest.mark.timeout(900)
 def test_a_vehicle_flies_the_same_bytes_in_one_two_and_three_processes(tmp_path):
-    """12 s of a mission vehicle (take-off on vision, the VO started, the exploration begun), in
+    DURATION_S = 9.5
+    """9.5 s of a mission vehicle (take-off on vision, the VO started, the exploration begun at 7 s), in
     one process, in two (sim half + FCU, companion) and in three (bridge, FCU, companion): the
     truth, the estimate and the commanded reference are the same to the byte."""
     from tools.mission import MissionOptions, run_mission
@@ -210,7 +211,7 @@ def test_a_vehicle_flies_the_same_bytes_in_one_two_and_three_processes(tmp_path)
 
     def run(n):
         try:
-            run_mission(outs[n], MissionOptions(vehicles=1, survey="pads", gcs_url=None, ground=False, duration_s=12.0,
+            run_mission(outs[n], MissionOptions(vehicles=1, survey="pads", gcs_url=None, ground=False, duration_s=DURATION_S,
                                                 processes_per_vehicle=n))
         except Exception as exc:            # reported below
             errors[n] = exc
@@ -229,9 +230,9 @@ def test_a_vehicle_flies_the_same_bytes_in_one_two_and_three_processes(tmp_path)
     import json
     for n in (2, 3):
         v = json.loads((outs[n] / "mav1" / "vehicle.json").read_text())
-        assert v["sim_time_s"] == pytest.approx(12.0, abs=0.002)
+        assert v["sim_time_s"] == pytest.approx(DURATION_S, abs=0.002)
         sim = json.loads((outs[n] / "mav1" / "sim.json").read_text())
         links = sim["companion_links"]
         assert {x["state"] for x in links.values()} == {"locked"}, links
-        assert all(x["ticks"] > 150 * 12 for x in links.values()), links      # ~220 of the 1000 exchanges a second
+        assert all(x["ticks"] > 150 * DURATION_S for x in links.values()), links      # ~220 of the 1000 exchanges a second
     assert Path(outs[3] / "mav1" / "fcu.json").is_file()

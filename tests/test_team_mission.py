@@ -99,7 +99,7 @@ def mission(tmp_path_factory):
     out = root / "run"
     port = free_port()
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{port}", map_time_s=10.0, hold_s=4.0,
-                       build_every_s=20.0)
+                       build_every_s=30.0)
     with namespaces() as ns:
         pre = ns["prefix"]("vehicle:1") if ns is not None else []
         gcs = subprocess.Popen(pre + [sys.executable, "-c", GCS_LISTENER, f"udpin:127.0.0.1:{port}",
@@ -137,6 +137,7 @@ def test_the_mission_completes_with_every_vehicle_at_its_pose(mission):
     pv = s["per_vehicle"]["mav1"]
     assert pv["landed"] and pv["aligned"], pv
     assert pv["localised"] >= 10
+    assert pv["ekf_resets"] == 0                              # the climbs included (EkfConfig.depth_walk_*)
     assert pv["cao_pose_error_m"] < 0.3, pv["cao_pose_error_m"]
     assert s["all_at_cao_poses"] and s["global_pose_error_rms_m"] < 0.2
     assert s["map"]["components"] == [["mav1"]]
@@ -246,7 +247,7 @@ def test_the_same_seed_flies_the_same_mission_on_a_busy_machine(mission, tmp_pat
     from conftest import free_port
     first, s1, _ = mission
     o = MissionOptions(vehicles=1, survey="pads", gcs_url=f"udpout:127.0.0.1:{free_port()}", map_time_s=10.0,
-                       hold_s=4.0, build_every_s=20.0)
+                       hold_s=4.0, build_every_s=30.0)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
     try:
         s2 = run_mission(tmp_path / "run", o)

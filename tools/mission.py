@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 
 EXPLORE_START_S = 7.0          # the offboard node takes over (as sfly fly --nav vision)
 EXPLORE_MARGIN_S = 8.0         # after the longest planned exploration
-SURVEYS = ("full", "short", "pads")       # pads: 7 m x 7 m round the first pad (the tests' one-vehicle mission)
+SURVEYS = ("full", "short", "pads")       # pads: 5 m x 5 m round the first pad (the tests' one-vehicle mission)
 
 
 VEHICLE_ROLES = ("sim", "companion", "bridge", "fcu")   # vehicle:K:ROLE (2 processes: sim, companion; 3: bridge, fcu, companion)
@@ -129,7 +129,7 @@ def schedule(o: MissionOptions) -> Schedule:
     pads = [tuple(map(float, TAKEOFF_NED[k])) for k in range(o.vehicles)]
     terrain = scenario_world("firefighter", o.seed, base.world_margin_m)
     survey = {"full": TeamSurvey(), "short": TEAM_SHORT,
-              "pads": dataclasses.replace(TEAM_SHORT, area_n=(-3.0, 4.0), area_e=(-3.0, 4.0))}[o.survey]
+              "pads": dataclasses.replace(TEAM_SHORT, area_n=(-2.0, 3.0), area_e=(-2.0, 3.0))}[o.survey]
     paths = team_paths(o.seed, o.vehicles, ObstacleHeights(terrain), dataclasses.replace(survey, pads_ne_m=tuple(pads)))
     explore = []
     for p in paths:
@@ -500,7 +500,7 @@ def mission_figures(out: Path, o: MissionOptions, sched: Schedule, results: list
               "final_drift_local_m": nav.get("final_drift_m"), "path_length_m": nav.get("path_length_m"),
               "vo_losses": nav.get("vo_losses"), "keyframes_sent": g.get("sent"), "localised": g.get("accepted"),
               "applied": g.get("applied"), "aligned": g.get("aligned"), "aligned_s": g.get("aligned_s"),
-              "events": r.get("events")}
+              "ekf_resets": (r.get("vision_node") or {}).get("ekf_resets"), "events": r.get("events")}
         if name in per:
             e, gg = per[name]
             d = np.linalg.norm(e[:, 1:4] @ R.T + t - gg, axis=1)

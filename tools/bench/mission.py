@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         base = _run(root / "baseline", dataclasses.replace(o, ground=False))
         print(f"baseline (no ground station): wall {base['wall_time_s']:.0f} s")
     print(f"{'vehicle':8} {'drift with':>11} {'without':>8} {'global RMS':>11} {'to CAO pose':>12} "
-          f"{'localised':>10} {'path m':>7}")
+          f"{'localised':>10} {'path m':>7} {'EKF resets':>10}")
     for name, v in sorted(s["per_vehicle"].items()):
         b = (base or {}).get("per_vehicle", {}).get(name, {})
 
@@ -63,7 +63,8 @@ def main(argv=None) -> int:
             return f"{x * scale:.2f}{unit}" if isinstance(x, (int, float)) else "-"
         print(f"{name:8} {f(v.get('final_drift_local_m')):>11} {f(b.get('final_drift_local_m')):>8} "
               f"{f(v.get('global_pose_error_rms_m')):>11} {f(v.get('cao_pose_error_m')):>12} "
-              f"{str(v.get('localised')) + '/' + str(v.get('keyframes_sent')):>10} {f(v.get('path_length_m')):>7}")
+              f"{str(v.get('localised')) + '/' + str(v.get('keyframes_sent')):>10} {f(v.get('path_length_m')):>7} "
+              f"{str(v.get('ekf_resets')):>10}")
     print(f"global pose error RMS {s.get('global_pose_error_rms_m', float('nan')):.3f} m, "
           f"max {s.get('global_pose_error_max_m', float('nan')):.3f} m")
     m = s.get("map") or {}

@@ -143,7 +143,7 @@ def pytest_runtest_logreport(report):
     import json
     import os
     path = os.environ.get("SFLY_TEST_TIMES")
-    if not path:
+    if not path or hasattr(report, "node"):       # (under xdist the controller's copy of a worker's report)
         return
     row = {"worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "test": report.nodeid, "phase": report.when,
            "start": round(getattr(report, "start", 0.0), 3), "s": round(report.duration, 3), "outcome": report.outcome}

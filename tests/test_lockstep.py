@@ -224,7 +224,7 @@ def test_a_vehicle_flies_the_same_bytes_in_one_two_and_three_processes(tmp_path)
     assert not errors, errors
     for name in ("groundtruth_local.tum", "estimate_local.tum", "reference.tum"):
         one = (outs[1] / "mav1" / name).read_bytes()
-        assert len(one.splitlines()) > 100, name
+        assert len(one.splitlines()) > 50, name            # the reference: from 7.5 s, at 50 Hz
         for n in (2, 3):
             assert (outs[n] / "mav1" / name).read_bytes() == one, (name, n)
     import json

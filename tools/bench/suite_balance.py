@@ -17,6 +17,8 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=20)
     a = ap.parse_args(argv)
     rows = [json.loads(line) for line in a.times.read_text().splitlines() if line.strip()]
+    if any(r["worker"] != "main" for r in rows):   # (files written before the controller's copies were left out)
+        rows = [r for r in rows if r["worker"] != "main"]
     if not rows:
         print(f"{a.times}: no rows")
         return 1

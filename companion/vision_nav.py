@@ -392,9 +392,10 @@ class VisionNavNode:
         st.vo_states[res.state.value] = st.vo_states.get(res.state.value, 0) + 1
         st.vo_losses = self.vo.losses
         p_m = None
-        if res.state not in (VoState.TRACKING, VoState.RELOCALISED):
+        tracking = res.state in (VoState.TRACKING, VoState.RELOCALISED)
+        if not tracking:
             self._kf_depth = None                          # a new VO map comes in units of its own
-        if res.T_wc is not None and res.state in (VoState.TRACKING, VoState.RELOCALISED):
+        if res.T_wc is not None and tracking:
             if self.metres_per_unit is None:
                 self._prescale()
             p, q, R = vo_measurement(res, self.metres_per_unit)

@@ -17,8 +17,9 @@ Stages with files between them, as offline (`sfly map`):
 3. localisation: a keyframe stamped t is localised (groundstation.localiser) against the
    latest build j with T_j + build_latency_s <= t; none yet: refused.
 4. coverage: CAO (the `solve` given, tools.cao.solve, over the final height map, from the vehicles' positions in
-   the map frame) and one path per vehicle (groundstation.paths), sent as PLANs, one vehicle
-   after the other in the planner's order, each due when the one before should have arrived.
+   the map frame) and one path per vehicle (groundstation.paths), sent as PLANs; each due at
+   its departure in the planner's order, the flights overlapped where they keep apart
+   (groundstation.paths.stagger), the landing `hold_s` after the last should have arrived.
 
 Time and reproducibility. Everything here is decided in simulation time: build j waits until
 every vehicle still connected has told a clock past T_j (its HEARTBEAT; a vehicle's messages
@@ -57,7 +58,7 @@ class LiveConfig:
     hold_s: float = 10.0              # every vehicle at its pose this long before the landing
     plan_speed_mps: float = 2.0       # as the exploration's (2.5 m/s), a little slower: the poses are the goal
     plan_climb_mps: float | None = 0.7    # up and down along the paths (a downward camera's VO loses a fast climb)
-    plan_margin_s: float = 4.0        # added to each path's flight time before the next vehicle goes
+    plan_margin_s: float = 4.0        # after the arrivals: before a vehicle that waits for them, and the hold
     vehicles: int = 3                 # CAO places this many (those that are still flying, at most)
     seed: int = 1
 
@@ -443,22 +444,29 @@ class LiveStation:
                       cfg=CaoConfig(seed=self.cfg.seed))
         poses["vehicle_names"] = names
         self.cao = poses
-        (self.out.parent / "cao" / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
         due = self.cfg.plan_due_s
-        order = [names[i - 1] for i in poses["order"]]
-        schedule = []
         from companion.trajectory import Waypoints
-        for name in order:
-            k = names.index(name)
+        from groundstation.coverage import CoverageParams
+        from groundstation.paths import PathConfig, stagger
+        paths, flights = [], []
+        for k in range(len(names)):
             path = np.asarray(poses["paths"][k], float).reshape(-1, 3)
             # its flight as the vehicle will fly it: minimum snap from where it is through the path
             yaw = np.full(len(path), np.nan)
             yaw[-1] = 0.0
-            traj = Waypoints(path, yaw, self.cfg.plan_speed_mps, self.cfg.plan_climb_mps).trajectory(
-                np.asarray(poses["start"][k], float), 0.0)
-            schedule.append((name, k, path, due))
-            due += traj.duration_s + self.cfg.plan_margin_s
-        land_s = due + self.cfg.hold_s
+            paths.append(path)
+            flights.append(Waypoints(path, yaw, self.cfg.plan_speed_mps, self.cfg.plan_climb_mps).trajectory(
+                np.asarray(poses["start"][k], float), 0.0))
+        params = CoverageParams(**poses["params"]) if isinstance(poses.get("params"), dict) else CoverageParams()
+        order_k = [names.index(name) for name in order]
+        departs = stagger(flights, order_k, keep_m=params.min_separation_m + PathConfig().margin_m,
+                          margin_s=self.cfg.plan_margin_s)
+        schedule = [(name, k, paths[k], due + departs[k]) for name, k in zip(order, order_k)]
+        arrive = due + max(departs[k] + flights[k].duration_s for k in order_k)
+        land_s = arrive + self.cfg.plan_margin_s + self.cfg.hold_s
+        poses["departures_s"] = [round(due + departs[k], 3) for k in range(len(names))]
+        poses["land_s"] = round(land_s, 3)
+        (self.out.parent / "cao" / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
         for name, k, path, due_s in schedule:
             goal = poses["vehicles"][k]
             p = Plan(k + 1, "cao", int(round(due_s * 1e9)), path, 0.0, self.cfg.plan_speed_mps,
@@ -504,7 +512,8 @@ class LiveStation:
         if self.latency_s:
             out["localisation_ms_median"] = float(np.median(self.latency_s) * 1e3)
         if self.cao is not None:
-            out["cao"] = {k: self.cao[k] for k in ("J", "visible_share", "start_visible_share", "order", "evaluations")
+            out["cao"] = {k: self.cao[k] for k in ("J", "visible_share", "start_visible_share", "order", "evaluations",
+                                                   "departures_s", "land_s")
                           if k in self.cao}
         return out
 

@@ -18,6 +18,13 @@ down to its pose:
 
 The result per vehicle is a list of waypoints (north, east, down) in the terrain's frame,
 start excluded, pose last. `PathError` says in one line why a team cannot be planned.
+
+Flown one after the other, the team waits on its slowest legs. `stagger` overlaps the flights
+where they keep apart: each vehicle (in the plan's order) leaves at the earliest step after the
+one before it at which its flight, as timed, keeps every pair at least as far apart as the
+one-at-a-time schedule keeps them (or `keep_m`, whichever is less) at every sampled instant;
+the one-at-a-time departure (all before it arrived) always qualifies, so staggering never
+brings two vehicles closer than the planner allowed.
 """
 from __future__ import annotations
 
@@ -206,3 +213,49 @@ def _shorten(pts: list, leg_free) -> list:
         i = j
     return out
 
+
+
+def stagger(trajectories, order: list[int], *, keep_m: float, margin_s: float = 0.0, step_s: float = 0.5,
+            sample_s: float = 0.1) -> list[float]:
+    """Departure times (s, the first at 0) per vehicle (in vehicle order) for its timed flight
+    `trajectories[k]` (`duration_s`, `sample(t)`; held at its ends outside [0, duration]), the
+    vehicles leaving in `order`, each no earlier than the one before it. A vehicle that goes only
+    once the others have arrived leaves `margin_s` after the last arrival (the one-at-a-time
+    schedule); an earlier step is taken where every pair keeps its separation (module docstring)."""
+    n = len(trajectories)
+    if sorted(order) != list(range(n)):
+        raise PathError(f"paths: order {order} is not one of {n} vehicles")
+    T = [float(tr.duration_s) for tr in trajectories]
+    seq = [0.0] * n
+    t = 0.0
+    for k in order:
+        seq[k] = t
+        t += T[k] + margin_s
+    horizon = np.arange(0.0, t + sample_s, sample_s)
+
+    def track(k: int, depart: float) -> np.ndarray:
+        return np.asarray(trajectories[k].sample(horizon - depart).p_ned_m, float)
+
+    ones = [track(k, seq[k]) for k in range(n)]
+    floor = np.full((n, n), np.inf)
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = float(np.min(np.linalg.norm(ones[i] - ones[j], axis=1)))
+            floor[i, j] = floor[j, i] = min(keep_m, d) - 1e-6
+    depart = [0.0] * n
+    placed: dict[int, np.ndarray] = {}
+    last, arrived = 0.0, 0.0
+    for pos, k in enumerate(order):
+        latest = arrived + margin_s if pos else 0.0
+        cand = last
+        while cand < latest - 1e-9:
+            P = track(k, cand)
+            if all(np.min(np.linalg.norm(P - Q, axis=1)) >= floor[k, i] for i, Q in placed.items()):
+                break
+            cand += step_s
+        else:
+            cand = latest
+        depart[k] = cand
+        placed[k] = track(k, cand)
+        last, arrived = cand, max(arrived, cand + T[k])
+    return depart

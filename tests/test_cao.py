@@ -159,6 +159,63 @@ def test_paths_keep_the_clearance_and_the_separation(firefighter_terrain):
         plan_team(t, starts, np.array([[10.0, 10.0, -8.0], [10.0, 11.0, -8.0], [30.0, 5.0, -8.0]]), p)
 
 
+def _flights(starts, plan, speed=2.0, climb=0.7):
+    from companion.trajectory import Waypoints
+    out = []
+    for k, path in enumerate(plan.paths):
+        yaw = np.full(len(path), np.nan)
+        yaw[-1] = 0.0
+        out.append(Waypoints(np.asarray(path, float), yaw, speed, climb).trajectory(starts[k], 0.0))
+    return out
+
+
+def _pair_distances(flights, departs, t):
+    P = [np.asarray(f.sample(t - d).p_ned_m) for f, d in zip(flights, departs)]
+    return {(i, j): np.linalg.norm(P[i] - P[j], axis=1) for i in range(len(P)) for j in range(i + 1, len(P))}
+
+
+def test_staggered_flights_keep_the_one_at_a_time_separation(firefighter_terrain):
+    """The same team's flights overlapped (groundstation.paths.stagger): they end sooner than one
+    at a time, each vehicle leaves no earlier than the one before it, and on a grid five times
+    finer than stagger's own, no pair comes closer than keep_m or than the one-at-a-time
+    schedule brings it (within what 0.1 s of flight at 2 m/s can close); a vehicle whose path
+    crosses another's leaves late enough to cross behind it."""
+    from groundstation.paths import stagger
+    _, t = firefighter_terrain
+    p = CoverageParams()
+    starts = np.array([[0.0, 0.0, -4.0], [0.0, 3.0, -4.0], [0.0, 6.0, -4.0]])
+    goals = np.array([[30.0, 8.0, -6.0], [20.0, 25.0, -12.0], [12.0, 18.0, -10.0]])
+    plan = plan_team(t, starts, goals, p)
+    flights = _flights(starts, plan)
+    keep, margin = p.min_separation_m + 0.5, 4.0
+    seq, at = [0.0] * 3, 0.0
+    for k in plan.order:
+        seq[k] = at
+        at += flights[k].duration_s + margin
+    d = stagger(flights, plan.order, keep_m=keep, margin_s=margin)
+    end = lambda dep: max(x + f.duration_s for x, f in zip(dep, flights))
+    print(f"\nthree flights one at a time: {end(seq):.1f} s; staggered {end(d):.1f} s, departures {d}")
+    assert end(d) < end(seq) - 5.0
+    assert [d[k] for k in plan.order] == sorted(d) and d[plan.order[0]] == 0.0
+    grid = np.arange(0.0, end(seq) + 1.0, 0.02)
+    one, both = _pair_distances(flights, seq, grid), _pair_distances(flights, d, grid)
+    for pair in one:
+        assert both[pair].min() >= min(keep, one[pair].min()) - 0.1, pair
+    # B's path crosses A's: it leaves late enough to cross behind A, sooner than one at a time
+    from companion.trajectory import min_snap
+    f2 = [min_snap(np.array([[0.0, 0.0, -4.0], [10.0, 0.0, -4.0]]), speed_mps=2.0),
+          min_snap(np.array([[5.0, -4.5, -4.0], [5.0, 6.0, -4.0]]), speed_mps=2.0)]
+    d2 = stagger(f2, [0, 1], keep_m=keep, margin_s=margin)
+    grid2 = np.arange(0.0, 40.0, 0.02)
+    gap = _pair_distances(f2, d2, grid2)[(0, 1)]
+    print(f"crossing: B leaves at {d2[1]:.1f} s (one at a time: {f2[0].duration_s + margin:.1f} s), "
+          f"closest {gap.min():.2f} m")
+    assert 0.0 < d2[1] < f2[0].duration_s + margin and gap.min() >= keep - 0.1
+    assert _pair_distances(f2, [0.0, 0.0], grid2)[(0, 1)].min() < keep      # leaving together would not do
+    with pytest.raises(PathError, match="order"):
+        stagger(f2, [1, 1], keep_m=keep)
+
+
 def test_sfly_dem_and_cao_write_the_documented_files(tmp_path):
     dem = tmp_path / "dem"
     r = subprocess.run(SFLY + ["dem", "--seed", "1", "--out", str(dem)], cwd=ROOT, capture_output=True, text=True,

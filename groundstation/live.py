@@ -458,6 +458,7 @@ class LiveStation:
             flights.append(Waypoints(path, yaw, self.cfg.plan_speed_mps, self.cfg.plan_climb_mps).trajectory(
                 np.asarray(poses["start"][k], float), 0.0))
         params = CoverageParams(**poses["params"]) if isinstance(poses.get("params"), dict) else CoverageParams()
+        order = [names[i - 1] for i in poses["order"]]
         order_k = [names.index(name) for name in order]
         departs = stagger(flights, order_k, keep_m=params.min_separation_m + PathConfig().margin_m,
                           margin_s=self.cfg.plan_margin_s)

@@ -11,6 +11,17 @@ lockstep flag is run free against the wall clock with its latest controls.
 A silent autopilot is reported, never papered over: the physics holds at the
 current time (no zero commands are substituted), the bridge re-sends the last
 HIL_SENSOR and says so within `peer_timeout_s`.
+
+The autopilot is known by its first HEARTBEAT on the link (PX4's simulator module sends one
+as it connects, a PX4 board one a second; our FCU says MAV_AUTOPILOT_GENERIC). To PX4 the
+bridge
+- sends motion capture as ODOMETRY with MAV_ESTIMATOR_TYPE_VISION: PX4 routes MOCAP to
+  `vehicle_mocap_odometry`, which EKF2 does not read, and VISION to the external vision EKF2
+  fuses (EKF2_EV_CTRL, set in `airframes/<name>/px4/`);
+- runs the HIL exchange at PX4's 250 Hz when no rate was asked for (`hil_rate_auto`,
+  switched while PX4 boots, before its first HIL_ACTUATOR_CONTROLS): PX4 integrates its IMU
+  at IMU_INTEG_RATE, 250 Hz in SITL, and stalls within a second of simulated time at 1 kHz;
+  with another rate asked for, one warning says so, and a stall names the cause.
 """
 from __future__ import annotations
 
@@ -36,6 +47,7 @@ log = logging.getLogger(__name__)
 ACCEL_BITS, GYRO_BITS, MAG_BITS = 0x7, 0x38, 0x1C0
 BARO_BITS = 0x200 | 0x800 | 0x1000     # abs pressure, pressure altitude, temperature: PX4 needs all three
 LOCKSTEP_FLAG = 1
+PX4_HIL_RATE_HZ = 250                   # PX4 SITL's IMU_INTEG_RATE (px4-rc.simulator)
 GPS_EPOCH_US = 1_767_225_600_000_000    # 2026-01-01T00:00:00Z: HIL_GPS time_usec is read as UTC
 
 COLLISION_DEPTH_M = 0.3      # the world's surface this far above the landing gear: a flight into a structure
@@ -62,6 +74,7 @@ class BridgeConfig:
     resend_after_s: float = 0.2        # re-send the pending HIL_SENSOR (a lossy UDP link may have eaten it)
     sysid: int = 1
     compid: int = 51                   # the simulator's component id, as PX4's Gazebo plugin uses
+    hil_rate_auto: bool = False        # no rate asked for: PX4's 250 Hz when the autopilot is PX4
 
 
 def required_bytes_per_s(cfg: BridgeConfig, mocap_hz: int, gps_hz: int, truth_interval_us: int = 5000) -> float:
@@ -111,6 +124,7 @@ class HilBridge:
         rng = [np.random.default_rng(s) for s in seeds]
         noisy = cfg.sensors.noise
         s = airframe.sensors
+        self._imu_seed = seeds[0]
         self.imu = Imu(s.imu, cfg.hil_rate_hz, rng[0], noisy)
         self.baro = Barometer(s.baro, rng[1], noisy)
         self.mag = Magnetometer(s.mag, rng[2], noisy)
@@ -139,6 +153,7 @@ class HilBridge:
         self.collisions = 0                                      # flights into the world's structures
         self._in_collision = False
         self._scheduled: list[tuple[int, int, int]] = []
+        self.peer_autopilot: int | None = None                  # MAV_AUTOPILOT_* of its first HEARTBEAT
         self.state: FdmState = fdm.state()
 
     @property
@@ -161,7 +176,8 @@ class HilBridge:
                 t, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                 r.p_ned_m[0], r.p_ned_m[1], r.p_ned_m[2], list(r.q_wxyz),
                 nan, nan, nan, nan, nan, nan, [nan] * 21, [nan] * 21, 0,
-                mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100))
+                mavlink.MAV_ESTIMATOR_TYPE_VISION if self.peer_autopilot == mavlink.MAV_AUTOPILOT_PX4
+                else mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100))
         if self._gps_due.due(t):
             g = self.gps.sample(st.lat_deg, st.lon_deg, st.alt_amsl_m, st.v_ned_mps)
             vn, ve, vd = g.v_ned_mps
@@ -216,12 +232,42 @@ class HilBridge:
                 self._on_controls(msg)
             elif kind == "COMMAND_LONG":
                 self._on_command(msg)
+            elif kind == "HEARTBEAT" and self.peer_autopilot is None:
+                self._on_first_heartbeat(msg)
         if not self.awaiting:
             if self._reported_silent:
                 log.warning("autopilot on %s answering again (sim time %.3f s)", self.ep.link.url, self.t_us * 1e-6)
                 self._reported_silent = False
             self._silent_since_wall = None
         return not self.awaiting
+
+    def _on_first_heartbeat(self, msg) -> None:
+        self.peer_autopilot = int(msg.autopilot)
+        if self.peer_autopilot != mavlink.MAV_AUTOPILOT_PX4:
+            return
+        rate = self.cfg.hil_rate_hz
+        if rate == PX4_HIL_RATE_HZ:
+            log.info("PX4 on %s", self.ep.link.url)
+        elif self.cfg.hil_rate_auto and self.lockstep is None:
+            self.set_hil_rate(PX4_HIL_RATE_HZ)
+            log.info("PX4 on %s: HIL at %d Hz, PX4's IMU_INTEG_RATE (was %d Hz)", self.ep.link.url, PX4_HIL_RATE_HZ, rate)
+        else:
+            log.warning("PX4 on %s at %d Hz HIL: PX4 integrates its IMU at IMU_INTEG_RATE (%d Hz in SITL) and "
+                        "stalls at other rates; use --hil-rate %d", self.ep.link.url, rate, PX4_HIL_RATE_HZ,
+                        PX4_HIL_RATE_HZ)
+
+    def set_hil_rate(self, hz: int) -> None:
+        """Another HIL rate, before the autopilot's first HIL_ACTUATOR_CONTROLS (it has not
+        started its clock): the exchange period and the IMU's sample rate (its noise stream
+        started again from the same seed)."""
+        import dataclasses
+        if self.lockstep is not None:
+            raise BridgeError("the HIL rate can change only before the autopilot's first HIL_ACTUATOR_CONTROLS")
+        if hz <= 0 or self.cfg.physics_rate_hz % hz:
+            raise BridgeError(f"HIL rate {hz} Hz must divide the physics rate {self.cfg.physics_rate_hz} Hz")
+        self.cfg = dataclasses.replace(self.cfg, hil_rate_hz=hz)
+        self.ticks_per_exchange = self.cfg.physics_rate_hz // hz
+        self.imu = Imu(self.airframe.sensors.imu, hz, np.random.default_rng(self._imu_seed), self.cfg.sensors.noise)
 
     def _on_controls(self, msg) -> None:
         self.armed = bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -303,8 +349,12 @@ class HilBridge:
         if waited >= self.cfg.peer_timeout_s and not self._reported_silent:
             self.silent_reports += 1
             self._reported_silent = True
-            log.error("autopilot not answering on %s: no HIL_ACTUATOR_CONTROLS for %.1f s (sim held at %.3f s)",
-                      self.ep.link.url, waited, self.t_us * 1e-6)
+            why = ""
+            if self.peer_autopilot == mavlink.MAV_AUTOPILOT_PX4 and self.cfg.hil_rate_hz != PX4_HIL_RATE_HZ:
+                why = (f": PX4 stalls at {self.cfg.hil_rate_hz} Hz HIL (its IMU_INTEG_RATE is {PX4_HIL_RATE_HZ} Hz "
+                       f"in SITL); run the bridge with --hil-rate {PX4_HIL_RATE_HZ}")
+            log.error("autopilot not answering on %s: no HIL_ACTUATOR_CONTROLS for %.1f s (sim held at %.3f s)%s",
+                      self.ep.link.url, waited, self.t_us * 1e-6, why)
         if now - self._sent_wall >= self.cfg.resend_after_s and self._pending:
             for msg in self._pending:
                 self.ep.send(msg)

@@ -115,6 +115,8 @@ def _print_summary(summary: dict, out: Path | None) -> None:
 def cmd_bridge(args) -> int:
     import airframes
     from bridge.fdm import FlightDynamics
+    from pymavlink.dialects.v20 import development as mavlink
+
     from bridge.hil import BridgeConfig, HilBridge, check_link_capacity
     from common.links import open_link
     from common.mavlink_io import MavEndpoint
@@ -124,11 +126,12 @@ def cmd_bridge(args) -> int:
     af = airframes.load(sc.airframe, sc.jsbsim_model)
     url = args.autopilot or f"tcpin:0.0.0.0:{HIL_PORT + args.instance}"
     sysid = args.instance + 1
-    cfg = BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz, sensors=sc.sensors,
-                       sysid=sysid, peer_timeout_s=args.peer_timeout)
+    cfg = BridgeConfig(hil_rate_hz=sc.hil_rate_hz, physics_rate_hz=sc.physics_rate_hz,
+                       sensors=sc.sensors, sysid=sysid, peer_timeout_s=args.peer_timeout,
+                       hil_rate_auto=args.hil_rate is None and not _scenario_sets(args.scenario, "hil_rate_hz"))
     link = open_link(url)
     baud = getattr(link, "baud", None)
-    if baud is not None and args.hil_rate is None and args.scenario is None:
+    if baud is not None and cfg.hil_rate_auto:
         # a serial line without a rate asked for: PX4's 250 Hz rather than the 1 kHz of fast links
         import dataclasses
         cfg = dataclasses.replace(cfg, hil_rate_hz=250)
@@ -161,7 +164,9 @@ def cmd_bridge(args) -> int:
         link.close()
     wall = time.monotonic() - t0
     stats = ep.stats()
-    print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges, "
+    peer = {None: "no autopilot", mavlink.MAV_AUTOPILOT_PX4: "PX4"}.get(bridge.peer_autopilot, "autopilot")
+    print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges at "
+          f"{bridge.cfg.hil_rate_hz} Hz with {peer}, "
           f"HIL link {json.dumps(stats)}")
     if frames is not None:
         print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "

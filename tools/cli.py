@@ -146,6 +146,8 @@ def cmd_bridge(args) -> int:
     ep = MavEndpoint(link, sysid=sysid, compid=cfg.compid, tlog=tlog)
     bridge = HilBridge(af, fdm, ep, cfg, seed=sc.seed * 1000 + sysid)
     frames = _bridge_world_and_cameras(bridge, sc, af, args.frames, sysid)
+    from common.config import FailureStep
+    bridge.schedule_failures([(f.t_s, f.motor, FailureStep.TYPES[f.type]) for f in sc.failures])
     duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     stop = _Stop()
     truth = []

@@ -3,10 +3,18 @@
 Per exchange the bridge sends ODOMETRY (motion capture, when due), HIL_GPS (when
 enabled and due), HIL_STATE_QUATERNION (ground truth, at the interval the
 autopilot asked for) and HIL_SENSOR (its `time_usec` is the autopilot's clock),
-then waits for one HIL_ACTUATOR_CONTROLS and advances the physics by one HIL
-period. Until the first HIL_ACTUATOR_CONTROLS arrives (PX4 boots for ~64 ms of
-sim time) it paces itself against the wall clock; an autopilot that clears the
-lockstep flag is run free against the wall clock with its latest controls.
+then waits for the HIL_ACTUATOR_CONTROLS stamped with that time (an answer with
+another stamp, e.g. a second answer to a re-sent HIL_SENSOR, is counted in
+`stale_controls` and not used) and advances the physics by one HIL period.
+
+Start (`run`): no simulated time passes before the autopilot is there (the link
+has a peer). Then the bridge holds the first exchange until the autopilot answers
+it, so how soon the autopilot answers does not change the flight: in lockstep
+nothing waits on the wall clock. PX4 is the exception: it boots on simulated
+time (its modules start as the HIL_SENSORs come, ~64 ms of them before its first
+answer), so to PX4 (known by its HEARTBEAT) the bridge paces the exchanges
+against the wall clock until that answer. An autopilot that clears the lockstep
+flag is run free against the wall clock with its latest controls.
 
 A silent autopilot is reported, never papered over: the physics holds at the
 current time (no zero commands are substituted), the bridge re-sends the last
@@ -141,6 +149,7 @@ class HilBridge:
         self.awaiting = False
         self.exchanges = 0
         self.silent_reports = 0
+        self.stale_controls = 0                        # HIL_ACTUATOR_CONTROLS not stamped with the pending time
         self._pending: list = []
         self._sent_wall = 0.0
         self._silent_since_wall: float | None = None
@@ -270,6 +279,11 @@ class HilBridge:
         self.imu = Imu(self.airframe.sensors.imu, hz, np.random.default_rng(self._imu_seed), self.cfg.sensors.noise)
 
     def _on_controls(self, msg) -> None:
+        if not self.awaiting or msg.time_usec != self.t_us:
+            self.stale_controls += 1           # an answer to an exchange already done (a repeat's second answer)
+            if self.lockstep is None:
+                self.lockstep = bool(msg.flags & LOCKSTEP_FLAG)    # a booting PX4's late answer says which it is
+            return
         self.armed = bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         n = len(self.controls)
         self.controls = [float(c) for c in msg.controls[:n]] if self.armed else [0.0] * n
@@ -325,6 +339,24 @@ class HilBridge:
         self.exchanges += 1
         self.awaiting = False
 
+    def _await_peer(self, should_stop, give_up_after_s: float | None) -> bool:
+        """Until the link has a peer (a TCP client connected, a first datagram), reading what it
+        sends (its HEARTBEAT); simulated time does not move. False if told to stop first."""
+        t0 = time.monotonic()
+        said = False
+        while not self.ep.link.connected:
+            if should_stop():
+                return False
+            if give_up_after_s is not None and time.monotonic() - t0 > give_up_after_s:
+                raise AutopilotSilent(f"no autopilot on {self.ep.link.url} in {give_up_after_s:.0f} s")
+            if not said and time.monotonic() - t0 > 1.0:
+                log.info("waiting for an autopilot on %s", self.ep.link.url)
+                said = True
+            self.ep.wait(0.05)
+            self.collect()
+        self.collect()
+        return True
+
     def _check_collision(self, terrain_m: float, p_ned_m) -> None:
         """The world's surface under the vehicle above its landing gear by more than a landing
         squashes it: the vehicle flew into a structure. JSBSim's ground springs then throw it
@@ -367,18 +399,22 @@ class HilBridge:
         t0_wall = time.monotonic()
         t0_sim_us = self.t_us
         end_us = None if duration_s is None else int(duration_s * 1e6)
+        if not self._await_peer(should_stop, give_up_after_s):
+            return
+        t0_wall = time.monotonic()
         while (end_us is None or self.t_us < end_us) and not should_stop():
             self.send_sensors()
             if self.lockstep is not False:
                 deadline_boot = time.monotonic() + period_s
                 while not self.collect():
-                    if self.lockstep is None and time.monotonic() >= deadline_boot:
-                        break     # booting autopilot: pace at the HIL rate without waiting
+                    paced = self.lockstep is None and self.peer_autopilot == mavlink.MAV_AUTOPILOT_PX4
+                    if paced and time.monotonic() >= deadline_boot:
+                        break     # PX4 booting on simulated time: pace at the HIL rate without waiting
                     wait_s = min(0.05, self.cfg.resend_after_s)
-                    if self.lockstep is None:          # booting: no longer than this exchange's period
+                    if paced:                          # no longer than this exchange's period
                         wait_s = min(wait_s, max(0.0, deadline_boot - time.monotonic()))
                     self.ep.wait(wait_s)
-                    if self.lockstep is not None:
+                    if not paced:
                         self.check_peer()
                         if (give_up_after_s is not None and self._silent_since_wall is not None
                                 and time.monotonic() - self._silent_since_wall > give_up_after_s):

@@ -361,3 +361,35 @@ def test_an_autopilot_started_before_the_bridge_over_udp_still_meets_it(udp_port
     while (m := log.recv_match(type="HIL_ACTUATOR_CONTROLS")) is not None:
         answers += bool(m.flags & 1)
     assert answers > 1500                                   # lockstep from early in the 2000 exchanges
+
+
+def test_bridge_and_autopilot_fly_the_same_hover_to_the_bit_on_a_busy_machine(tcp_port, tmp_path):
+    """`sfly bridge` and `sfly autopilot` over TCP, the built-in plan (arm at 1 s, take off to
+    2 m), 6 s: flown twice, the second time beside two processes spinning on the cores. The
+    bridge holds the first exchange until the FCU answers, takes only the answer stamped with the
+    pending time, and the FCU answers a re-sent HIL_SENSOR without ticking: the ground truth is
+    identical to the bit."""
+    import hashlib
+    import sys
+    hog = "import time\nt = time.monotonic() + 120\nwhile time.monotonic() < t: pass\n"
+    runs = []
+    for busy in (False, True):
+        out = tmp_path / ("busy" if busy else "idle")
+        hogs = [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2 if busy else 0)]
+        try:
+            ap = Proc(["autopilot", "--sim", f"tcp:127.0.0.1:{tcp_port}", "--gcs", "none", "--fly-plan"])
+            bridge = Proc(["bridge", "--autopilot", f"tcpin:127.0.0.1:{tcp_port}", "--duration", "6",
+                           "--out", str(out)])
+            try:
+                assert bridge.p.wait(timeout=300) == 0, "".join(bridge.stderr)
+            finally:
+                bridge.stop()
+                ap.stop()
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
+        runs.append(hashlib.sha256((out / "groundtruth.tum").read_bytes()).hexdigest())
+        truth = read_tum(out / "groundtruth.tum")
+        assert truth[-1, 0] >= 5.9 and -truth[-1, 3] > 1.0                      # it flew
+    assert runs[0] == runs[1]

@@ -168,7 +168,7 @@ def cmd_bridge(args) -> int:
     stats = ep.stats()
     peer = {None: "no autopilot", mavlink.MAV_AUTOPILOT_PX4: "PX4"}.get(bridge.peer_autopilot, "autopilot")
     print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges at "
-          f"{bridge.cfg.hil_rate_hz} Hz with {peer}, "
+          f"{bridge.cfg.hil_rate_hz} Hz with {peer}, {bridge.stale_controls} stale answers, "
           f"HIL link {json.dumps(stats)}")
     if frames is not None:
         print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "

@@ -150,6 +150,11 @@ class HilBridge:
         self.exchanges = 0
         self.silent_reports = 0
         self.stale_controls = 0                        # HIL_ACTUATOR_CONTROLS not stamped with the pending time
+        self.free_running = False                      # --realtime
+        self.late_exchanges = 0                        # --realtime: exchanges sent more than a period late
+        self.worst_late_s = 0.0
+        self.late_frames = 0                           # --realtime: camera frames more than a frame period late
+        self.frames_sent_rt = 0
         self._pending: list = []
         self._sent_wall = 0.0
         self._silent_since_wall: float | None = None
@@ -279,7 +284,9 @@ class HilBridge:
         self.imu = Imu(self.airframe.sensors.imu, hz, np.random.default_rng(self._imu_seed), self.cfg.sensors.noise)
 
     def _on_controls(self, msg) -> None:
-        if not self.awaiting or msg.time_usec != self.t_us:
+        if self.free_running:
+            pass                               # real time: the latest answer stands, whatever exchange it was for
+        elif not self.awaiting or msg.time_usec != self.t_us:
             self.stale_controls += 1           # an answer to an exchange already done (a repeat's second answer)
             if self.lockstep is None:
                 self.lockstep = bool(msg.flags & LOCKSTEP_FLAG)    # a booting PX4's late answer says which it is
@@ -339,6 +346,37 @@ class HilBridge:
         self.exchanges += 1
         self.awaiting = False
 
+    def _run_realtime(self, duration_s: float | None, should_stop, on_advance) -> None:
+        period_s = 1.0 / self.cfg.hil_rate_hz
+        end_us = None if duration_s is None else int(duration_s * 1e6)
+        self.free_running = True
+        if not self._await_peer(should_stop, None):
+            return
+        t0_wall, t0_sim_us = time.monotonic(), self.t_us
+        while (end_us is None or self.t_us < end_us) and not should_stop():
+            due = t0_wall + (self.t_us - t0_sim_us) * 1e-6
+            delay = due - time.monotonic()
+            if delay > 0:
+                self.ep.wait(delay)            # reading the autopilot meanwhile
+                while time.monotonic() < due:
+                    time.sleep(max(0.0, due - time.monotonic()))
+            late = time.monotonic() - due
+            if late > period_s:
+                self.late_exchanges += 1
+                self.worst_late_s = max(self.worst_late_s, late)
+            rendered = sum(self.cameras.frames.values()) if self.cameras is not None else 0
+            self.send_sensors()
+            if self.cameras is not None:
+                new = sum(self.cameras.frames.values()) - rendered
+                self.frames_sent_rt += new
+                if new and time.monotonic() - due > 1.0 / max(m.spec.rate_hz for m in self.cameras.models):
+                    self.late_frames += new    # handed over more than a frame period after its time
+            self.collect()                     # whatever has come: the latest controls stand
+            self.awaiting = False
+            if on_advance is not None:
+                on_advance(self)
+            self.advance()
+
     def _await_peer(self, should_stop, give_up_after_s: float | None) -> bool:
         """Until the link has a peer (a TCP client connected, a first datagram), reading what it
         sends (its HEARTBEAT); simulated time does not move. False if told to stop first."""
@@ -393,8 +431,15 @@ class HilBridge:
             self._sent_wall = now
 
     def run(self, duration_s: float | None, speed: float = 0.0, give_up_after_s: float | None = None,
-            should_stop=lambda: False, on_advance=None) -> None:
-        """Process mode: the bridge alone in its process, the autopilot across a real link."""
+            should_stop=lambda: False, on_advance=None, realtime: bool = False) -> None:
+        """Process mode: the bridge alone in its process, the autopilot across a real link.
+        `realtime`: free-running against the wall clock, as a real board in HITL needs (it runs on
+        its own clock): every exchange at its wall time, the latest controls used, never waiting
+        for an answer; an exchange sent more than one period after its time is late
+        (`late_exchanges`, `worst_late_s`)."""
+        if realtime:
+            self._run_realtime(duration_s, should_stop, on_advance)
+            return
         period_s = 1.0 / self.cfg.hil_rate_hz
         t0_wall = time.monotonic()
         t0_sim_us = self.t_us

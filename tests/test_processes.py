@@ -393,3 +393,24 @@ def test_bridge_and_autopilot_fly_the_same_hover_to_the_bit_on_a_busy_machine(tc
         truth = read_tum(out / "groundtruth.tum")
         assert truth[-1, 0] >= 5.9 and -truth[-1, 3] > 1.0                      # it flew
     assert runs[0] == runs[1]
+
+
+def test_realtime_bridge_runs_free_and_counts_what_is_late(tcp_port, tmp_path):
+    """`sfly bridge --realtime`: free-running against the wall clock (a board in HITL runs on its
+    own clock), the latest controls used; every exchange accounted for, the late ones counted in
+    its summary, and the vehicle flies (the built-in plan: arm at 1 s, take off)."""
+    ap = Proc(["autopilot", "--sim", f"tcp:127.0.0.1:{tcp_port}", "--gcs", "none", "--fly-plan"])
+    bridge = Proc(["bridge", "--autopilot", f"tcpin:127.0.0.1:{tcp_port}", "--realtime", "--duration", "4",
+                   "--hil-rate", "250", "--out", str(tmp_path)])
+    try:
+        assert bridge.p.wait(timeout=120) == 0, "".join(bridge.stderr)
+        out = bridge.p.stdout.read()
+    finally:
+        bridge.stop()
+        ap.stop()
+    assert "1000 exchanges at 250 Hz" in out, out
+    line = next(x for x in out.splitlines() if x.startswith("bridge: real time:"))
+    late, total = (int(v) for v in line.split(":")[2].split("exchanges")[0].split(" of "))
+    assert total == 1000 and 0 <= late <= total, line
+    truth = read_tum(tmp_path / "groundtruth.tum")
+    assert truth[-1, 0] >= 3.9 and -(truth[-1, 3] - truth[0, 3]) > 0.5              # it took off

@@ -153,7 +153,7 @@ def cmd_bridge(args) -> int:
     truth = []
     t0 = time.monotonic()
     try:
-        _run_bridge_recording(bridge, duration, args.speed, stop, truth, frames)
+        _run_bridge_recording(bridge, duration, args.speed, stop, truth, frames, realtime=args.realtime)
     finally:
         if tlog:
             tlog.close()
@@ -170,6 +170,11 @@ def cmd_bridge(args) -> int:
     print(f"bridge: simulated {bridge.t_us * 1e-6:.1f} s in {wall:.1f} s, {bridge.exchanges} exchanges at "
           f"{bridge.cfg.hil_rate_hz} Hz with {peer}, {bridge.stale_controls} stale answers, "
           f"HIL link {json.dumps(stats)}")
+    if args.realtime:
+        n = max(1, bridge.exchanges)
+        print(f"bridge: real time: {bridge.late_exchanges} of {bridge.exchanges} exchanges late "
+              f"({100.0 * bridge.late_exchanges / n:.2f} %, worst {bridge.worst_late_s * 1e3:.1f} ms), "
+              f"{bridge.late_frames} of {bridge.frames_sent_rt} frames late")
     if frames is not None:
         print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "
               f"{frames.dropped} dropped on {args.frames}")
@@ -198,7 +203,7 @@ def _bridge_world_and_cameras(bridge, sc, af, frames_url, sysid):
     return sender
 
 
-def _run_bridge_recording(bridge, duration, speed, stop, truth: list, frames=None) -> None:
+def _run_bridge_recording(bridge, duration, speed, stop, truth: list, frames=None, realtime: bool = False) -> None:
     """Run the bridge, keeping ground truth at 100 Hz (and the frame link moving)."""
     from common.clock import Every
     due = Every(100)
@@ -210,7 +215,7 @@ def _run_bridge_recording(bridge, duration, speed, stop, truth: list, frames=Non
             st = b.state
             truth.append((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
 
-    bridge.run(duration, speed=speed, should_stop=stop, on_advance=record)
+    bridge.run(duration, speed=speed, should_stop=stop, on_advance=record, realtime=realtime)
 
 
 # --------------------------------------------------------------------------- autopilot
@@ -372,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int)
     b.add_argument("--duration", type=float, help="simulated seconds (default: until stopped)")
     b.add_argument("--speed", type=float, default=0.0, help="pace to the wall clock (1 = real time, 0 = lockstep only)")
+    b.add_argument("--realtime", action="store_true", help="free-running in real time, as a board in HITL needs: "
+                   "never wait for the autopilot, count every late exchange and frame")
     b.add_argument("--peer-timeout", type=float, default=0.5, help="report a silent autopilot after this many s")
     b.add_argument("--out", help="folder for hil.tlog and groundtruth.tum")
     b.add_argument("--frames", metavar="URL", help="send the scenario's cameras on this link (frame link, e.g. "

@@ -414,3 +414,33 @@ def test_realtime_bridge_runs_free_and_counts_what_is_late(tcp_port, tmp_path):
     assert total == 1000 and 0 <= late <= total, line
     truth = read_tum(tmp_path / "groundtruth.tum")
     assert truth[-1, 0] >= 3.9 and -(truth[-1, 3] - truth[0, 3]) > 0.5              # it took off
+
+
+@pytest.mark.parametrize("args, files", [
+    (["fly", "--nav", "mocap", "--trajectory", "figure8", "--duration", "9"], ["groundtruth.tum", "reference.tum"]),
+    (["record", "--mono", "--duration", "7"], ["mav0/state_groundtruth_estimate0/data.csv", "mav0/imu0/data.csv",
+                                                "mav0/cam0/data.csv", "mav0/vo0/keyframes.csv"]),
+], ids=["fly-mocap-figure8", "record"])
+def test_a_seeded_run_is_the_same_to_the_bit_on_a_busy_machine(args, files, tmp_path):
+    """`sfly fly --nav mocap` (the NMPC on the figure-eight) and a short `sfly record` (the
+    take-off's camera frames and the VO's first keyframes), each flown twice, the second time
+    beside a process spinning on a core (the suite's other worker loads the other): nothing
+    that decides the flight reads the wall clock (the NMPC's budget counts its iterations in
+    lockstep), so the files are identical."""
+    import hashlib
+    import sys
+    hog = "import time\nt = time.monotonic() + 300\nwhile time.monotonic() < t: pass\n"
+    digests = []
+    for busy in (False, True):
+        out = tmp_path / ("busy" if busy else "idle")
+        hogs = [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(1 if busy else 0)]
+        try:
+            r = subprocess.run(SFLY + args + ["--out", str(out)], cwd=ROOT, env=ENV, capture_output=True, text=True,
+                               timeout=600)
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
+        assert r.returncode == 0, r.stderr[-2000:]
+        digests.append([hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files])
+    assert digests[0] == digests[1]

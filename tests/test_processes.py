@@ -418,7 +418,7 @@ def test_realtime_bridge_runs_free_and_counts_what_is_late(tcp_port, tmp_path):
 
 @pytest.mark.parametrize("args, files", [
     (["fly", "--nav", "mocap", "--trajectory", "figure8", "--duration", "9"], ["groundtruth.tum", "reference.tum"]),
-    (["record", "--mono", "--duration", "7"], ["mav0/state_groundtruth_estimate0/data.csv", "mav0/imu0/data.csv",
+    (["record", "--mono", "--duration", "6"], ["mav0/state_groundtruth_estimate0/data.csv", "mav0/imu0/data.csv",
                                                 "mav0/cam0/data.csv", "mav0/vo0/keyframes.csv"]),
 ], ids=["fly-mocap-figure8", "record"])
 def test_a_seeded_run_is_the_same_to_the_bit_on_a_busy_machine(args, files, tmp_path):
@@ -442,5 +442,6 @@ def test_a_seeded_run_is_the_same_to_the_bit_on_a_busy_machine(args, files, tmp_
                 h.kill()
                 h.wait()
         assert r.returncode == 0, r.stderr[-2000:]
+        assert all(len((out / f).read_text().splitlines()) > 5 for f in files)      # a flight, not just headers
         digests.append([hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files])
     assert digests[0] == digests[1]

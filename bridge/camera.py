@@ -647,7 +647,7 @@ def _lane_shade(n, U, V, DEP, C00, C10, C01, C11, background, OUT):
         OUT[k] = val if DEP[k] < np.inf else background
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex, PY, off, ncols,
             top, gmax, background, order, far, out_img, out_depth):
     """Render (radiance, depth) into out_img, out_depth: rows of tiles in the given order
@@ -757,7 +757,7 @@ def _render(X0, Y0, Z0, R, inv_m, RT, c1, c2, c3, T1, T2, T3, h, w, P, Q, H, tex
                                 out_depth[v, u0 + lx] = DEP[k0 + lx]
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _lane_rays(rays, T2):
     """The ray table in sub-tile lanes: (sub-tile row, column, xyz, lane) float64, lanes
     row by row (so a row of results is one store); pixels past the image edge repeat the
@@ -777,7 +777,7 @@ def _lane_rays(rays, T2):
     return out
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _cones(rays, T):
     """Per T x T tile: unit mean direction c and the largest angle between c and a ray of
     the tile (with a margin), camera frame."""
@@ -821,7 +821,7 @@ def _cones(rays, T):
     return out
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _expose(radiance, scale, black, sat, out):
     """Noise-free exposure: gain, black level, saturation, rounding to 8 bits."""
     h, w = radiance.shape
@@ -831,7 +831,7 @@ def _expose(radiance, scale, black, sat, out):
             out[v, u] = np.uint8(min(int(x + 0.5), 255))
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _expose_noisy(rng, radiance, scale, black, read_var, shot_k, sat, out):
     """Exposure with read and shot noise: one standard normal per pixel, row by row, drawn
     from the camera's Generator in numba (numpy's ziggurat and stream: the same numbers as

@@ -11,10 +11,21 @@ Frames go to sinks, callables taking a bridge.camera.Frame: the in-process Frame
 the companion, a frame-link sender for a companion in another process, the run's Rerun
 recording, a EuRoC writer. A sink that raises is logged once and removed; the bridge
 keeps flying.
+
+In lockstep the rig renders in the bridge's thread, at the exchange where an exposure closes
+(the simulation waits for it). Free-running (`sfly bridge --realtime`) the exchanges cannot
+wait for a 20 ms render at 250 Hz, so `start_worker(wall_of)` moves the rendering to a thread
+of its own: the exchange only hands it the exposure and the poses inside it (the renderer's
+kernels release the GIL). A frame handed to the sinks more than a frame period after its
+exposure closed (`wall_of(t_s)` maps simulation time to the wall clock) is counted late;
+a frame whose exposure closes while the worker still has `MAX_BEHIND` to render is dropped,
+oldest first, and counted.
 """
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections import deque
 from collections.abc import Callable
 
@@ -28,6 +39,8 @@ log = logging.getLogger(__name__)
 
 FrameSink = Callable[[Frame], None]
 HISTORY_S = 0.25                 # poses kept: longer than any exposure plus one HIL period
+RENDER_PRIORITY = 5              # worker: SCHED_FIFO priority, below the exchange loop's (bridge.hil)
+MAX_BEHIND = 2                   # worker: frames waiting to be rendered before the oldest is dropped
 
 
 class CameraRig:
@@ -46,6 +59,13 @@ class CameraRig:
         self._sinks: list[FrameSink] = []
         self.frames = {s.name: 0 for s in cameras}
         self.render_s = 0.0                               # wall time spent capturing (profiling)
+        self.late = 0                                     # worker: frames handed over more than a period late
+        self.dropped = 0                                  # worker: frames dropped, the worker behind
+        self.worst_late_s = 0.0
+        self._jobs: deque | None = None                   # worker: (model index, t_open, t_close, poses)
+        self._wake = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._wall_of = None
         warm_up(renderer)                                 # compile now, not inside the first frame
 
     def add_sink(self, sink: FrameSink) -> None:
@@ -55,8 +75,8 @@ class CameraRig:
         return self.ids[name]
 
     # ------------------------------------------------------------------ poses
-    def _state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        h = self._hist
+    def _state_at(self, t_s: float, h=None) -> tuple[np.ndarray, np.ndarray]:
+        h = self._hist if h is None else h
         if t_s <= h[0][0]:
             return h[0][1], h[0][2]
         for (ta, qa, pa), (tb, qb, pb) in zip(h, list(h)[1:]):
@@ -70,7 +90,6 @@ class CameraRig:
 
     def on_state(self, t_us: int, q_wxyz, p_ned_m) -> None:
         """The state at t_us (after an advance): capture every frame whose exposure has closed."""
-        import time
         t_s = t_us * 1e-6
         self._hist.append((t_s, np.array(q_wxyz, dtype=float), np.array(p_ned_m, dtype=float) + self.offset))
         while len(self._hist) > 2 and self._hist[1][0] < t_s - HISTORY_S:
@@ -83,11 +102,70 @@ class CameraRig:
                 self._next_k[i] += 1
                 if t_open < self._hist[0][0] - 1e-9:
                     continue                                  # before the rig started: no pose to render
+                if self._jobs is not None:
+                    self._queue_job(i, t_open, t_s)
+                    continue
                 w0 = time.perf_counter()
                 frame = m.capture(t_open, self._state_at)
                 self.render_s += time.perf_counter() - w0
                 self.frames[m.spec.name] += 1
                 self._emit(frame)
+
+    # ------------------------------------------------------------------ free-running: a render thread
+    def start_worker(self, wall_of) -> None:
+        """Render in a thread from now on; `wall_of(t_s)` is the wall-clock (time.monotonic) due
+        time of simulation time t_s."""
+        if self._worker is not None:
+            return
+        self._wall_of = wall_of
+        self._jobs = deque()
+        self._stop = False
+        self._worker = threading.Thread(target=self._work, name="camera-rig", daemon=True)
+        self._worker.start()
+
+    def stop_worker(self, timeout_s: float = 2.0) -> None:
+        """Render what is waiting (up to timeout_s) and stop the thread."""
+        if self._worker is None:
+            return
+        self._stop = True
+        self._wake.set()
+        self._worker.join(timeout_s)
+        self._worker = None
+
+    def _queue_job(self, i: int, t_open: float, t_close: float) -> None:
+        jobs = self._jobs
+        while len(jobs) >= MAX_BEHIND:
+            jobs.popleft()
+            self.dropped += 1
+        jobs.append((i, t_open, t_close, tuple(self._hist)))
+        self._wake.set()
+
+    def _work(self) -> None:
+        jobs = self._jobs
+        _render_thread_setup()
+        while True:
+            try:
+                i, t_open, t_close, hist = jobs.popleft()
+            except IndexError:
+                if self._stop:
+                    return
+                self._wake.wait(0.05)
+                self._wake.clear()
+                continue
+            m = self.models[i]
+            w0 = time.perf_counter()
+            try:
+                frame = m.capture(t_open, lambda t, h=hist: self._state_at(t, h))
+            except Exception as exc:                      # a render that fails must not stop the bridge
+                log.error("camera %s: render failed (%s: %s)", m.spec.name, type(exc).__name__, exc)
+                continue
+            self.render_s += time.perf_counter() - w0
+            self.frames[m.spec.name] += 1
+            self._emit(frame)
+            late = time.monotonic() - self._wall_of(t_close)
+            if late > 1.0 / m.spec.rate_hz:
+                self.late += 1
+            self.worst_late_s = max(self.worst_late_s, late)
 
     def _emit(self, frame: Frame) -> None:
         for sink in list(self._sinks):
@@ -97,6 +175,23 @@ class CameraRig:
                 log.error("camera %s: frame sink %s failed (%s: %s); it gets no more frames",
                           frame.camera, getattr(sink, "__qualname__", sink), type(exc).__name__, exc)
                 self._sinks.remove(sink)
+
+
+def _render_thread_setup() -> None:
+    """The free-running render thread: one renderer thread (numba's count is per calling thread:
+    about 20 ms a cam0 frame, the camera budget, without a second core to share with the rest),
+    under SCHED_FIFO below the exchange loop's priority when the OS allows it, so that a frame
+    is handed over a render's time after its exposure whatever else runs."""
+    import os
+    try:
+        import numba
+        numba.set_num_threads(1)
+    except Exception:                       # (numba's threading layer may refuse: it renders as it is)
+        pass
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RENDER_PRIORITY))
+    except (AttributeError, PermissionError, OSError):
+        pass                                # the bridge has said so once for its exchange loop
 
 
 def frame_link_sink(sender, rig: CameraRig) -> FrameSink:

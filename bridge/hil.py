@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -58,6 +59,7 @@ LOCKSTEP_FLAG = 1
 PX4_HIL_RATE_HZ = 250                   # PX4 SITL's IMU_INTEG_RATE (px4-rc.simulator)
 GPS_EPOCH_US = 1_767_225_600_000_000    # 2026-01-01T00:00:00Z: HIL_GPS time_usec is read as UTC
 
+REALTIME_PRIORITY = 10       # --realtime: SCHED_FIFO priority of the exchange loop (1..99)
 COLLISION_DEPTH_M = 0.3      # the world's surface this far above the landing gear: a flight into a structure
 
 # worst-case MAVLink 2 frame sizes on the wire: payload + 10 header + 2 CRC (unsigned)
@@ -114,6 +116,23 @@ def check_link_capacity(cfg: BridgeConfig, baud: int | None, airframe: Airframe)
                           f"{have / 1000:.1f} kB/s{hint}")
 
 
+
+def _realtime_priority(on: bool) -> bool:
+    """The calling thread (the free-running exchange loop) under SCHED_FIFO, as a real-time
+    simulator's pacing thread should be, when the OS allows it (root or CAP_SYS_NICE); said once
+    and carried on without it otherwise. `on=False` puts it back. True if it is now FIFO."""
+    try:
+        if on:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return on
+    except (AttributeError, PermissionError, OSError) as exc:
+        if on:
+            log.warning("--realtime: the exchange loop runs without real-time priority (SCHED_FIFO refused: %s); "
+                        "late exchanges are likelier on a busy machine", exc)
+        return False
+
 class HilBridge:
     """One vehicle's world: JSBSim, sensors, and the HIL exchange with its autopilot."""
 
@@ -154,7 +173,9 @@ class HilBridge:
         self.late_exchanges = 0                        # --realtime: exchanges sent more than a period late
         self.worst_late_s = 0.0
         self.late_frames = 0                           # --realtime: camera frames more than a frame period late
-        self.frames_sent_rt = 0
+        self.frames_sent_rt = 0                        # --realtime: frames rendered and handed over
+        self.frames_dropped_rt = 0                     # --realtime: frames not rendered, the renderer behind
+        self.worst_frame_late_s = 0.0
         self._pending: list = []
         self._sent_wall = 0.0
         self._silent_since_wall: float | None = None
@@ -353,36 +374,46 @@ class HilBridge:
         if not self._await_peer(should_stop, None):
             return
         t0_wall, t0_sim_us = time.monotonic(), self.t_us
-        while (end_us is None or self.t_us < end_us) and not should_stop():
-            due = t0_wall + (self.t_us - t0_sim_us) * 1e-6
-            delay = due - time.monotonic()
-            if delay > 0:
-                self.ep.wait(delay)            # reading the autopilot meanwhile
-                while time.monotonic() < due:
-                    time.sleep(max(0.0, due - time.monotonic()))
-            late = time.monotonic() - due
-            if late > period_s:
-                self.late_exchanges += 1
+        rig = self.cameras
+        if rig is not None:                    # rendering off the exchange's thread
+            rig.start_worker(lambda t_s: t0_wall + t_s - t0_sim_us * 1e-6)
+        fifo = _realtime_priority(True)         # (after the worker started: it keeps the normal policy)
+        try:
+            while (end_us is None or self.t_us < end_us) and not should_stop():
+                due = t0_wall + (self.t_us - t0_sim_us) * 1e-6
+                delay = due - time.monotonic()
+                if delay > 0:
+                    self.ep.wait(delay)            # reading the autopilot meanwhile
+                    while time.monotonic() < due:
+                        time.sleep(max(0.0, due - time.monotonic()))
+                late = time.monotonic() - due
+                if late > period_s:
+                    self.late_exchanges += 1
                 self.worst_late_s = max(self.worst_late_s, late)
-            rendered = sum(self.cameras.frames.values()) if self.cameras is not None else 0
-            self.send_sensors()
-            if self.cameras is not None:
-                new = sum(self.cameras.frames.values()) - rendered
-                self.frames_sent_rt += new
-                if new and time.monotonic() - due > 1.0 / max(m.spec.rate_hz for m in self.cameras.models):
-                    self.late_frames += new    # handed over more than a frame period after its time
-            self.collect()                     # whatever has come: the latest controls stand
-            self.awaiting = False
-            if on_advance is not None:
-                on_advance(self)
-            self.advance()
+                self.send_sensors()
+                self.collect()                     # whatever has come: the latest controls stand
+                self.awaiting = False
+                if on_advance is not None:
+                    on_advance(self)
+                self.advance()
+        finally:
+            if fifo:
+                _realtime_priority(False)
+            if rig is not None:
+                rig.stop_worker()
+                self.late_frames, self.frames_dropped_rt = rig.late, rig.dropped
+                self.frames_sent_rt = sum(rig.frames.values())
+                self.worst_frame_late_s = rig.worst_late_s
 
     def _await_peer(self, should_stop, give_up_after_s: float | None) -> bool:
         """Until the link has a peer (a TCP client connected, a first datagram), reading what it
-        sends (its HEARTBEAT); simulated time does not move. False if told to stop first."""
+        sends (its HEARTBEAT); simulated time does not move. A serial line is always "connected":
+        there the peer is there once it has said something (PX4's HEARTBEAT, our FCU's greeting).
+        False if told to stop first."""
         t0 = time.monotonic()
         said = False
-        while not self.ep.link.connected:
+        serial = getattr(self.ep.link, "baud", None) is not None
+        while not self.ep.link.connected or (serial and self.ep.rx_messages == 0):
             if should_stop():
                 return False
             if give_up_after_s is not None and time.monotonic() - t0 > give_up_after_s:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import threading
 import zlib
 from collections import deque
 from dataclasses import dataclass
@@ -85,7 +86,8 @@ def encode(frame: WireFrame) -> bytes:
 
 
 class FrameSender:
-    """Queues frames and writes them to a link without blocking; drops the oldest when full."""
+    """Queues frames and writes them to a link without blocking; drops the oldest when full.
+    Thread-safe: a free-running bridge sends from its render thread and flushes from its loop."""
 
     def __init__(self, link: Link, max_queued: int = 4, frame_bytes_hint: int = 752 * 480 * 4, *,
                  lossless: bool = False):
@@ -100,13 +102,16 @@ class FrameSender:
         self._partial = b""
         self.sent = 0
         self.dropped = 0
+        self._lock = threading.RLock()
 
     def send(self, frame: WireFrame) -> None:
-        if len(self._queue) >= self._max and not self.lossless:
-            self._queue.popleft()
-            self.dropped += 1
-        self._queue.append(encode(frame))
-        self.flush()
+        data = encode(frame)
+        with self._lock:
+            if len(self._queue) >= self._max and not self.lossless:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(data)
+            self.flush()
         if self.lossless:
             self._drain()
 
@@ -132,6 +137,10 @@ class FrameSender:
 
     def flush(self) -> None:
         """Hand whole frames to the link while it takes them; links buffer and count their own drops."""
+        with self._lock:
+            self._flush()
+
+    def _flush(self) -> None:
         if self.lossless and not self.link.connected:
             if self.link.peer_left:                        # the reader has gone: nobody to keep them for
                 self.dropped += len(self._queue)

@@ -7,6 +7,7 @@
     DEVICE[,BAUD]       serial device via pyserial, raw 8N1, non-blocking
     serial:DEVICE[:BAUD]
     memory_pair()       in-process byte pipe (both ends), for nodes sharing a process
+    SharedLink(link)    one link, a view of it per component of one computer (mavlink-router's job)
 
 A link moves bytes, never objects: framing and parsing belong to
 common.mavlink_io. Every transport is one small class implementing the Link
@@ -933,3 +934,96 @@ def memory_pair(name: str = "mem", *, max_bytes: int = MEMORY_PIPE_MAX_BYTES) ->
     a_to_b, b_to_a = _Pipe(max_bytes), _Pipe(max_bytes)
     return (MemoryLink(f"memory:{name}/a", rx=b_to_a, tx=a_to_b),
             MemoryLink(f"memory:{name}/b", rx=a_to_b, tx=b_to_a))
+
+
+class SharedLink:
+    """One link shared by the MAVLink components of one computer, as mavlink-router shares a
+    companion computer's serial port: each component gets a view (`view()`) that reads every
+    byte that arrives on the link (each parses its own copy) and writes onto the link. A view's
+    unread bytes are bounded by `max_unread_bytes`: beyond that the oldest are dropped and
+    counted in its `rx_dropped_bytes`, so a component that stops reading cannot grow memory."""
+
+    def __init__(self, link: Link, max_unread_bytes: int = MEMORY_PIPE_MAX_BYTES) -> None:
+        self.link = link
+        self.max_unread_bytes = max_unread_bytes
+        self.views: list[_SharedView] = []
+        self._lock = threading.Lock()
+
+    def view(self, name: str) -> "_SharedView":
+        v = _SharedView(self, f"{self.link.url}#{name}")
+        self.views.append(v)
+        return v
+
+    def _pull(self) -> None:
+        with self._lock:
+            data = self.link.read()
+            if not data:
+                return
+            for v in self.views:
+                v._buf += data
+                over = len(v._buf) - self.max_unread_bytes
+                if over > 0:
+                    del v._buf[:over]
+                    v.rx_dropped_bytes += over
+
+    def stats(self) -> dict:
+        return {"url": self.link.url, "rx_bytes": self.link.rx_bytes, "tx_bytes": self.link.tx_bytes,
+                "tx_dropped_bytes": self.link.tx_dropped_bytes,
+                "rx_dropped_bytes": {v.url: v.rx_dropped_bytes for v in self.views}}
+
+    def close(self) -> None:
+        self.link.close()
+
+
+class _SharedView:
+    """A component's view of a SharedLink: the Link protocol over the shared one."""
+
+    def __init__(self, shared: SharedLink, url: str) -> None:
+        self.shared = shared
+        self.url = url
+        self._buf = bytearray()
+        self.rx_bytes = 0
+        self.rx_dropped_bytes = 0
+
+    @property
+    def tx_bytes(self) -> int:
+        return self.shared.link.tx_bytes
+
+    @property
+    def tx_dropped_bytes(self) -> int:
+        return self.shared.link.tx_dropped_bytes
+
+    def write(self, data: bytes) -> None:
+        self.shared.link.write(data)
+
+    def read(self) -> bytes:
+        self.shared._pull()
+        if not self._buf:
+            return b""
+        data = bytes(self._buf)
+        self._buf.clear()
+        self.rx_bytes += len(data)
+        return data
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        return bool(self._buf) or self.shared.link.wait_readable(timeout_s)
+
+    def fileno(self) -> int | None:
+        return self.shared.link.fileno()
+
+    def cork(self) -> None:
+        self.shared.link.cork()
+
+    def uncork(self) -> None:
+        self.shared.link.uncork()
+
+    @property
+    def connected(self) -> bool:
+        return self.shared.link.connected
+
+    @property
+    def peer_left(self) -> bool:
+        return self.shared.link.peer_left
+
+    def close(self) -> None:
+        """A view closes nothing: the link is the SharedLink's to close."""

@@ -120,7 +120,7 @@ class MavEndpoint:
 
     def __init__(self, link: Link, *, sysid: int, compid: int,
                  tlog: TlogWriter | None = None,
-                 clock_us: Callable[[], int] | None = None) -> None:
+                 clock_us: Callable[[], int] | None = None, tlog_received: bool = True) -> None:
         global _fastcrc_checked
         if not _fastcrc_checked:
             check_fastcrc()
@@ -131,6 +131,7 @@ class MavEndpoint:
             raise SflyError(f"MAVLink compid {compid} is outside 0..255")
         self.link = link
         self.tlog = tlog
+        self.tlog_received = tlog_received     # False: only what it sends (another endpoint logs the link's input)
         self.clock_us = clock_us or _wall_clock_us
         self.mav = mavlink.MAVLink(_LinkWriter(self), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -216,7 +217,7 @@ class MavEndpoint:
             t_s = t_us * 1e-6
             for m in msgs:
                 m._timestamp = t_s
-            if self.tlog is not None:
+            if self.tlog is not None and self.tlog_received:
                 for m in msgs:
                     self.tlog.write(t_us, frame_for_log(m.get_msgbuf()))
             self.rx_messages += len(msgs)

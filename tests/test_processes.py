@@ -418,12 +418,15 @@ def test_realtime_bridge_runs_free_and_counts_what_is_late(tcp_port, tmp_path):
 
 @pytest.mark.parametrize("args, files", [
     (["fly", "--nav", "mocap", "--trajectory", "figure8", "--duration", "9"], ["groundtruth.tum", "reference.tum"]),
+    (["fly", "--nav", "vision", "--trajectory", "short", "--duration", "12"], ["groundtruth.tum", "estimate.tum",
+                                                                             "reference.tum"]),
     (["record", "--mono", "--duration", "6"], ["mav0/state_groundtruth_estimate0/data.csv", "mav0/imu0/data.csv",
                                                 "mav0/cam0/data.csv", "mav0/vo0/keyframes.csv"]),
-], ids=["fly-mocap-figure8", "record"])
+], ids=["fly-mocap-figure8", "fly-vision-short", "record"])
 def test_a_seeded_run_is_the_same_to_the_bit_on_a_busy_machine(args, files, tmp_path):
-    """`sfly fly --nav mocap` (the NMPC on the figure-eight) and a short `sfly record` (the
-    take-off's camera frames and the VO's first keyframes), each flown twice, the second time
+    """`sfly fly --nav mocap` (the NMPC on the figure-eight), a short `sfly fly --nav vision`
+    (VO + EKF + NMPC: the take-off, the hand-over at 7 s, the path's first metres) and a short
+    `sfly record` (the take-off's camera frames and the VO's first keyframes), each flown twice, the second time
     beside a process spinning on a core (the suite's other worker loads the other): nothing
     that decides the flight reads the wall clock (the NMPC's budget counts its iterations in
     lockstep), so the files are identical."""

@@ -214,3 +214,14 @@ def test_rotor_failure_px4s_handling_against_ours_on_the_same_cut(px4_results, t
         assert r["hover_height_rms_m"] < 0.15, r                  # it hovered before the cut
         assert "worst_tilt_deg" in r and "height_loss_m" in r
     assert ours["airborne_at_land_s"] and ours["worst_tilt_deg"] < 10.0 and ours["height_loss_m"] < 0.5, ours
+
+
+@needs_px4
+def test_px4_hovers_with_its_hil_link_over_a_serial_line(px4_results):
+    """PX4's simulator link (TCP 4560) relayed onto a virtual serial pair whose other end the
+    bridge opens at 921,600 baud: PX4's MAVLink through our serial framing, not a byte lost or
+    garbled, and the hover as good as over TCP."""
+    r = px4_results["hover-mocap-serial"]
+    assert r["hover_height_rms_m"] < 0.10 and r["hover_xy_rms_m"] < 0.05, r
+    assert r["relay_tcp_to_serial_bytes"] > 1_000_000 and r["relay_serial_to_tcp_bytes"] > 1_000_000, r
+    assert r["relay_dropped_bytes"] == 0 and r["hil_rx_bad_crc"] == 0 and r["hil_rx_garbage_bytes"] == 0, r

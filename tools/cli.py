@@ -174,7 +174,8 @@ def cmd_bridge(args) -> int:
         n = max(1, bridge.exchanges)
         print(f"bridge: real time: {bridge.late_exchanges} of {bridge.exchanges} exchanges late "
               f"({100.0 * bridge.late_exchanges / n:.2f} %, worst {bridge.worst_late_s * 1e3:.1f} ms), "
-              f"{bridge.late_frames} of {bridge.frames_sent_rt} frames late")
+              f"{bridge.late_frames} of {bridge.frames_sent_rt} frames late (worst "
+              f"{bridge.worst_frame_late_s * 1e3:.1f} ms after its exposure), {bridge.frames_dropped_rt} not rendered")
     if frames is not None:
         print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "
               f"{frames.dropped} dropped on {args.frames}")
@@ -239,15 +240,18 @@ def cmd_autopilot(args) -> int:
             Path(args.out).mkdir(parents=True, exist_ok=True)
             tlog = TlogWriter(Path(args.out) / "gcs.tlog")
         links.append(MavEndpoint(open_link(args.gcs), sysid=sysid, compid=1, tlog=tlog))
+    companions = [MavEndpoint(open_link(u), sysid=sysid, compid=1) for u in args.companion or ()]
     o = sc.origin
     home = Origin(o.lat_deg, o.lon_deg, o.alt_amsl_m)
     root = _state_root(args)
     fcu = Fcu(af, FcuConfig(sysid=sysid, home=home, state_dir=None if root is None else root / f"vehicle{sysid}"),
               sim_ep, links)
+    from autopilot.telemetry import ONBOARD_RATES_HZ
+    for ep in companions:                  # an onboard wire: not signed, the onboard streams
+        fcu.add_link(ep, ONBOARD_RATES_HZ, internal=True)
     pilot = None
     if args.fly_plan:
         from common.links import memory_pair
-        from autopilot.telemetry import ONBOARD_RATES_HZ
         from groundstation.pilot import ScriptedPilot
         pilot_end, fcu_end = memory_pair("plan")
         fcu.add_link(MavEndpoint(fcu_end, sysid=sysid, compid=1), ONBOARD_RATES_HZ, internal=True)
@@ -391,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--instance", type=int, default=0)
     a.add_argument("--scenario", help="scenario TOML file (origin, airframe)")
     a.add_argument("--duration", type=float, help="stop after this much simulated time")
+    a.add_argument("--companion", action="append", metavar="URL", help="a companion computer's link (sfly "
+                   "companion --fcu), e.g. tcpin:127.0.0.1:14540; the onboard streams, unsigned; may be repeated")
     a.add_argument("--out", help="folder for gcs.tlog")
     a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
     a.add_argument("--state-root", help=f"parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
@@ -447,8 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
     f.set_defaults(func=cmd_fly)
 
-    from tools import cao as cao_cli, groundstation as groundstation_cli, localise as localise_cli, map as map_cli, \
-        mission as mission_cli, params_cli
+    from tools import cao as cao_cli, companion as companion_cli, groundstation as groundstation_cli, \
+        localise as localise_cli, map as map_cli, mission as mission_cli, params_cli
+    companion_cli.register(sub)
     mission_cli.register(sub)
     map_cli.register(sub)
     cao_cli.register(sub)
@@ -457,14 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     params_cli.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 
-    v = sub.add_parser("vserial", help="create a virtual serial pair and print its two device paths")
-    v.set_defaults(func=lambda args: _vserial())
+    sub.add_parser("vserial", help="a virtual serial pair, or a pty relayed to a TCP port (sfly vserial --help)",
+                   add_help=False)
     return p
-
-
-def _vserial() -> int:
-    from tools import vserial
-    return vserial.main([])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -472,6 +474,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["keys"]:
         from tools import keys
         return keys.main(argv[1:])
+    if argv[:1] == ["vserial"]:
+        from tools import vserial
+        return vserial.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)

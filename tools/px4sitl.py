@@ -16,7 +16,10 @@ in its own network namespace (`tests/test_px4.py` does).
 Cases (`run_case`): hover-mocap, hover-gps (take off to 2.5 m, hover 35 s, land), mission (a
 2 m square at 2.5 m as a MAVLink mission), rotor-px4 (hover; motor 1 stopped through PX4's
 own failure injection, MAV_CMD_INJECT_FAILURE: its allocation leaves it out, CA_FAILURE_MODE
-1), rotor-cut (hover; motor 1 cut in the bridge's physics, PX4 not told: its controller alone).
+1), rotor-cut (hover; motor 1 cut in the bridge's physics, PX4 not told: its controller alone),
+hover-mocap-serial (hover-mocap with the HIL link over a serial line: PX4's simulator link, TCP
+4560, relayed to a virtual serial pair (tools.vserial.TcpSerialRelay) whose other end the bridge
+opens at 921,600 baud, so PX4's bytes pass through our serial framing).
 `rotor_ours` flies our FCU through the same hover and the same cut for comparison.
 """
 from __future__ import annotations
@@ -40,7 +43,8 @@ AUTOSTART = 22100
 HOVER_M = 2.5
 HOVER_S = 35.0
 CUT_S = 30.0                      # simulation time of the motor cut (PX4 takes off at ~10 s)
-CASES = ("hover-mocap", "hover-gps", "mission", "rotor-px4", "rotor-cut")
+CASES = ("hover-mocap", "hover-gps", "mission", "rotor-px4", "rotor-cut", "hover-mocap-serial")
+SERIAL_BAUD = 921_600
 
 
 class Px4Error(SflyError):
@@ -196,10 +200,19 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
     b = find_build(build)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    serial = case.endswith("-serial")
+    relay = None
+    case = case.removesuffix("-serial")
     scen = out / "scenario.toml"
     scen.write_text(_scenario_text(case))
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    bridge_cmd = [sys.executable, "-m", "tools.cli", "-v", "bridge", "--autopilot", "tcpin:127.0.0.1:4560",
+    if serial:
+        from tools.vserial import TcpSerialRelay
+        relay = TcpSerialRelay("127.0.0.1", 4560).start()
+        hil = f"serial:{relay.path}:{SERIAL_BAUD}"
+    else:
+        hil = "tcpin:127.0.0.1:4560"
+    bridge_cmd = [sys.executable, "-m", "tools.cli", "-v", "bridge", "--autopilot", hil,
                   "--scenario", str(scen), "--duration", str(duration_s), "--speed", str(speed),
                   "--out", str(out / "bridge")]
     procs = []
@@ -208,7 +221,9 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
     try:
         procs.append(subprocess.Popen(bridge_cmd, cwd=ROOT, env=env, stdout=logs[0], stderr=subprocess.STDOUT))
         t_end = time.monotonic() + 30.0
-        while "listening on" not in (out / "bridge.log").read_text() and time.monotonic() < t_end:
+        ready = (lambda: relay.pair.clients_open[0]) if serial else \
+            (lambda: "listening on" in (out / "bridge.log").read_text())
+        while not ready() and time.monotonic() < t_end:
             if procs[0].poll() is not None:
                 last = (out / "bridge.log").read_text().strip().splitlines()
                 raise Px4Error(f"the bridge did not start: {last[-1] if last else 'no output'}")
@@ -231,7 +246,7 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
         t_arm = gcs.arm()
         gcs.takeoff(HOVER_M)
         t_up = gcs.t_s
-        res = {"case": case, "armed_s": t_arm, "takeoff_s": t_up}
+        res = {"case": case + ("-serial" if serial else ""), "armed_s": t_arm, "takeoff_s": t_up}
         if case == "mission":
             gcs.sleep_sim(10.0)
             gp = gcs.last["GLOBAL_POSITION_INT"]
@@ -275,6 +290,14 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
                 p.wait()
         for f in logs:
             f.close()
+        if relay is not None:
+            res_relay = {"relay_tcp_to_serial_bytes": relay.tcp_to_serial_bytes,
+                         "relay_serial_to_tcp_bytes": relay.serial_to_tcp_bytes,
+                         "relay_dropped_bytes": relay.dropped_bytes}
+            relay.stop()
+    if relay is not None:
+        res.update(res_relay)
+        res.update(_bridge_link_counts(out / "bridge.log"))
     res.update(figures(case, out / "bridge" / "groundtruth.tum", res))
     if "cut_s" in res:
         res.update(motor_commands(out / "bridge" / "hil.tlog", res["cut_s"]))
@@ -312,6 +335,16 @@ def figures(case: str, truth_path: Path, res: dict) -> dict:
         out["xy_drift_m"] = float(np.linalg.norm(p[after][-1, :2] - p[t <= res["cut_s"]][-1, :2]))
         out["airborne_at_land_s"] = bool(up[after][-1] > 1.0)
     return out
+
+
+def _bridge_link_counts(log: Path) -> dict:
+    """The HIL link's counters from the bridge's summary line (its MavEndpoint's stats)."""
+    import re
+    m = re.search(r"HIL link (\{.*\})", log.read_text())
+    if m is None:
+        return {}
+    d = json.loads(m.group(1))
+    return {f"hil_{k}": v for k, v in d.items() if isinstance(v, int)}
 
 
 def motor_commands(tlog: Path, cut_s: float) -> dict:

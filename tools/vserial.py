@@ -7,6 +7,12 @@ bridge and the other to the autopilot (``/dev/pts/7,921600``) and they talk
 as over a USB serial cable. The baud rate is accepted but not emulated: a pty
 moves bytes as fast as the relay copies them.
 
+`TcpSerialRelay` is the other half of a cable whose far end is a TCP socket (``socat
+TCP-LISTEN:4560 /dev/pts/N,raw``): it opens one side of a pair as its client and serves its
+bytes on a TCP port, so a program that speaks TCP (PX4 SITL's simulator link, a client of
+4560) talks to one that opens a serial device (``sfly bridge --autopilot /dev/pts/M,921600``)
+through the pty's framing. ``sfly vserial --tcp HOST:PORT`` prints the one device path.
+
 A side nobody has open behaves like an unplugged cable end: the kernel reports
 EIO on its master, the relay drops what would go to it, and polls until a
 client opens the slave again, so clients may close and reopen either side
@@ -20,6 +26,7 @@ import logging
 import os
 import select
 import signal
+import socket
 import sys
 import threading
 import time
@@ -239,6 +246,125 @@ class VirtualSerialPair:
             del dst.pending[:n]
 
 
+class TcpSerialRelay:
+    """A virtual serial pair whose side b is relayed to a TCP server socket on `host:port`
+    (one client at a time, the next accepted when it leaves; bytes for a side with nobody on it
+    are dropped and counted, as on a cable). `path` is side a's device, for the serial program.
+    Use as a context manager."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.pair = VirtualSerialPair()
+        self._srv: socket.socket | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.tcp_to_serial_bytes = self.serial_to_tcp_bytes = self.dropped_bytes = 0
+        self.clients = 0
+
+    def start(self) -> "TcpSerialRelay":
+        try:
+            srv = socket.create_server((self.host, self.port), reuse_port=False)
+        except OSError as exc:
+            raise SflyError(f"vserial: cannot listen on tcp {self.host}:{self.port} ({exc.strerror or exc})") from None
+        srv.setblocking(False)
+        self._srv = srv
+        self.port = srv.getsockname()[1]
+        self.pair.start()
+        b = self.pair.device_paths[1]
+        self._fd = os.open(b, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self._fd)
+        self._thread = threading.Thread(target=self._run, name="vserial-tcp", daemon=True)
+        self._thread.start()
+        log.info("tcp %s:%d <-> %s", self.host, self.port, self.path)
+        return self
+
+    @property
+    def path(self) -> str:
+        return self.pair.paths[0]
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._thread = None
+        os.close(self._fd)
+        self._srv.close()
+        self.pair.stop()
+
+    def __enter__(self) -> "TcpSerialRelay":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        conn: socket.socket | None = None
+        to_tcp = bytearray()
+        to_serial = bytearray()
+        try:
+            while not self._stop.is_set():
+                readers = [self._srv, self._fd] + ([conn] if conn is not None else [])
+                writers = ([conn] if conn is not None and to_tcp else []) + ([self._fd] if to_serial else [])
+                r, w, _ = select.select(readers, writers, [], 0.05)
+                if self._srv in r:
+                    new, _ = self._srv.accept()
+                    if conn is not None:
+                        new.close()                      # one client at a time
+                    else:
+                        new.setblocking(False)
+                        new.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                        conn = new
+                        self.clients += 1
+                if self._fd in r:
+                    try:
+                        data = os.read(self._fd, READ_CHUNK_BYTES)
+                    except (BlockingIOError, InterruptedError):
+                        data = b""
+                    if data:
+                        self.serial_to_tcp_bytes += len(data)
+                        if conn is None or len(to_tcp) + len(data) > PENDING_MAX_BYTES:
+                            self.dropped_bytes += len(data)
+                        else:
+                            to_tcp += data
+                if conn is not None and conn in r:
+                    try:
+                        data = conn.recv(READ_CHUNK_BYTES)
+                    except (BlockingIOError, InterruptedError):
+                        data = None
+                    except OSError:
+                        data = b""
+                    if data == b"":                          # the client left
+                        conn.close()
+                        conn = None
+                        self.dropped_bytes += len(to_tcp)
+                        to_tcp.clear()
+                    elif data:
+                        self.tcp_to_serial_bytes += len(data)
+                        if len(to_serial) + len(data) > PENDING_MAX_BYTES:
+                            self.dropped_bytes += len(data)
+                        else:
+                            to_serial += data
+                if conn is not None and to_tcp:
+                    try:
+                        del to_tcp[:conn.send(to_tcp)]
+                    except (BlockingIOError, InterruptedError):
+                        pass
+                    except OSError:
+                        conn.close()
+                        conn = None
+                if to_serial:
+                    try:
+                        del to_serial[:os.write(self._fd, to_serial)]
+                    except (BlockingIOError, InterruptedError):
+                        pass
+        except Exception:                    # never die silently: the cable would just go dead
+            log.exception("vserial tcp relay failed")
+        finally:
+            if conn is not None:
+                conn.close()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """sfly vserial [--link PATH_A PATH_B]: print two device paths, relay until SIGINT/SIGTERM."""
     parser = argparse.ArgumentParser(
@@ -247,6 +373,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "print its two device paths, one per line, and run until SIGINT/SIGTERM.")
     parser.add_argument("--link", nargs=2, metavar=("PATH_A", "PATH_B"),
                         help="also create symlinks with these names and print them instead")
+    parser.add_argument("--tcp", metavar="HOST:PORT", help="the cable's other end is a TCP server on HOST:PORT "
+                        "(e.g. 127.0.0.1:4560, where PX4 SITL connects): print the one device path")
     parser.add_argument("-v", "--verbose", action="store_true", help="log to stderr")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     if args.verbose:
@@ -264,7 +392,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError:        # not the main thread: the caller stops us some other way
             pass
     try:
-        pair = VirtualSerialPair(symlinks=args.link)
+        if args.tcp:
+            host, _, port = args.tcp.rpartition(":")
+            if not host or not port.isdigit() or not 0 <= int(port) < 65536:
+                print(f"sfly vserial: --tcp {args.tcp}: expected HOST:PORT, e.g. 127.0.0.1:4560", file=sys.stderr)
+                return 2
+            pair = TcpSerialRelay(host, int(port))
+        else:
+            pair = VirtualSerialPair(symlinks=args.link)
         try:
             pair.start()
         except SflyError as exc:
@@ -272,8 +407,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         try:
             try:
-                print(pair.paths[0])
-                print(pair.paths[1], flush=True)
+                if args.tcp:
+                    print(pair.path, flush=True)
+                else:
+                    print(pair.paths[0])
+                    print(pair.paths[1], flush=True)
             except OSError:           # stdout closed: nobody can learn the paths
                 return 1
             while not stop.is_set():

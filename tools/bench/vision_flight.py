@@ -5,12 +5,19 @@ per-call costs of the VO (one frame), the EKF propagation (one IMU sample) and t
 
     python -m tools.bench.vision_flight [--trajectory short|loops] [--seed 1] [--budget-ms 10]
                                         [--one-core] [--out DIR]
+    python -m tools.bench.vision_flight --realtime [--serial] [--trajectory loops] [--out DIR]
 
 The wall time of the loop is split into what the parts took (render, VO, EKF, NMPC) and the
 rest (bridge, FCU, MAVLink, the other nodes). Per-call figures are wall time in the loop;
 the VO's CPU time of the process is printed beside it (other load on the machine inflates
 the wall figures, not the CPU ones). `--one-core` pins the process to one CPU (the renderer's
 threads included), the companion's budget on the paper's single onboard core.
+
+`--realtime` flies the loop as the hardware would (tools.realtime_flight): the bridge, the FCU
+and the companion in three processes on the wall clock, joined by the HIL link (TCP, or with
+`--serial` a virtual serial pair at 921,600 baud), the companion's MAVLink link and the frame
+link, and prints the share of HIL exchanges and of frames on time (targets 99.9 % and 99 %),
+the worst delays, and the navigation and tracking figures. Default there: `loops` (5 minutes).
 """
 from __future__ import annotations
 
@@ -31,12 +38,19 @@ def _stats(xs, k: float) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench.vision_flight", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trajectory", default="short", help="short (24 m, ~40 s) or loops (372 m, ~280 s)")
+    ap.add_argument("--trajectory", help="short (24 m, ~40 s; the default) or loops (372 m, ~280 s; the default "
+                    "with --realtime)")
+    ap.add_argument("--realtime", action="store_true", help="three processes on the wall clock (see above)")
+    ap.add_argument("--serial", action="store_true", help="--realtime: the HIL link over a virtual serial pair")
+    ap.add_argument("--duration", type=float, help="--realtime: stop at this simulated time, s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--budget-ms", type=float, default=10.0, help="NMPC budget before the PID flies the step")
     ap.add_argument("--one-core", action="store_true", help="pin the process to one CPU")
     ap.add_argument("--out", help="keep the run folder here (default: none written)")
     args = ap.parse_args(argv)
+    if args.realtime:
+        return _realtime(args)
+    args.trajectory = args.trajectory or "short"
     if args.one_core and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
         try:
@@ -82,6 +96,19 @@ def main(argv=None) -> int:
         print(f"  navigation: final drift {nav['final_drift_m']:.3f} m over {nav['path_length_m']:.0f} m, "
               f"RMS ATE {nav['ate_rmse_m']:.3f} m, scale error {nav.get('scale_error_final_pct', float('nan')):+.2f} %, "
               f"VO lost {nav['vo_losses']} times")
+    return 0
+
+
+def _realtime(args) -> int:
+    import json
+    import tempfile
+    from tools import realtime_flight
+    traj = args.trajectory or "loops"
+    with tempfile.TemporaryDirectory(prefix="sfly-rt-") as tmp:
+        out = Path(args.out) if args.out else Path(tmp)
+        r = realtime_flight.run(out, trajectory=traj, seed=args.seed, duration_s=args.duration, serial=args.serial)
+    print(realtime_flight.summary_line(r))
+    print(json.dumps(r, indent=2))
     return 0
 
 

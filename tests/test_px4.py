@@ -189,6 +189,7 @@ def test_px4_hovers_at_2_5_m_on_motion_capture_and_on_gps(px4_results):
     # on GPS PX4 follows the receiver: its horizontal error is the bridge's GPS error (0.5 m a
     # axis, 60 s correlation); the barometer holds the height
     assert gps["hover_height_rms_m"] < 0.30 and gps["hover_xy_rms_m"] < 1.5, gps
+    assert gps["hover_xy_rms_m"] < gps["gps_xy_rms_m"] + 0.1, gps      # as good as its receiver
 
 
 @needs_px4

@@ -301,6 +301,9 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
     res.update(figures(case, out / "bridge" / "groundtruth.tum", res))
     if "cut_s" in res:
         res.update(motor_commands(out / "bridge" / "hil.tlog", res["cut_s"]))
+    if case == "hover-gps":
+        res["gps_xy_rms_m"] = gps_error(out / "bridge" / "hil.tlog", out / "bridge" / "groundtruth.tum",
+                                        res["takeoff_s"] + 8.0, res["land_s"])
     (out / "result.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
 
@@ -345,6 +348,32 @@ def _bridge_link_counts(log: Path) -> dict:
         return {}
     d = json.loads(m.group(1))
     return {f"hil_{k}": v for k, v in d.items() if isinstance(v, int)}
+
+
+def gps_error(tlog: Path, truth_path: Path, t0: float, t1: float) -> float:
+    """The horizontal RMS error of the bridge's own HIL_GPS against the truth over [t0, t1]: the
+    floor of a GPS hover (PX4 follows its receiver)."""
+    from pymavlink import mavutil
+    from bridge.hil import GPS_EPOCH_US
+    from common.config import Origin
+    from tools.recorder import read_tum
+    o = Origin()
+    r_e = 6378137.0
+    truth = read_tum(truth_path)
+    m = mavutil.mavlink_connection(str(tlog))
+    err = []
+    while True:
+        g = m.recv_match(type="HIL_GPS")
+        if g is None:
+            break
+        t = (g.time_usec - GPS_EPOCH_US) * 1e-6
+        if not t0 <= t <= t1:
+            continue
+        n = math.radians(g.lat * 1e-7 - o.lat_deg) * r_e
+        e = math.radians(g.lon * 1e-7 - o.lon_deg) * r_e * math.cos(math.radians(o.lat_deg))
+        err.append(math.hypot(n - np.interp(t, truth[:, 0], truth[:, 1]), e - np.interp(t, truth[:, 0], truth[:, 2])))
+    m.close()
+    return float(np.sqrt(np.mean(np.square(err)))) if err else float("nan")
 
 
 def motor_commands(tlog: Path, cut_s: float) -> dict:

@@ -269,6 +269,8 @@ def cmd_autopilot(args) -> int:
     finally:
         if tlog:
             tlog.close()
+    print(f"autopilot: simulated {fcu.t_us * 1e-6:.1f} s, {fcu.hil_sensor_count} HIL_SENSOR handled, "
+          f"HIL link {json.dumps(sim_ep.stats())}")
     return 0
 
 
@@ -464,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     params_cli.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 
+    sub.add_parser("faultproxy", help="a faulty link between two nodes: loss, delay, duplication, reordering, "
+                   "corruption, cuts; seeded (sfly faultproxy --help)", add_help=False)
     sub.add_parser("vserial", help="a virtual serial pair, or a pty relayed to a TCP port (sfly vserial --help)",
                    add_help=False)
     return p
@@ -477,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["vserial"]:
         from tools import vserial
         return vserial.main(argv[1:])
+    if argv[:1] == ["faultproxy"]:
+        from tools import faultproxy
+        return faultproxy.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose)

@@ -67,6 +67,22 @@ class FaultStep:
 
 
 @dataclass(frozen=True)
+class LinkFaultStep:
+    """A faulty link (`sfly faultproxy --scenario`): a proxy listening where a node connects,
+    passing to the node it stands for, with these faults each way (tools/faultproxy.py)."""
+    listen: str                      # udpin:HOST:PORT or tcpin:HOST:PORT
+    to: str                          # udpout:HOST:PORT or tcp:HOST:PORT
+    loss: float = 0.0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+    corrupt: float = 0.0
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    cuts: tuple = ()                 # [[start_s, duration_s], ...] after the proxy started
+    seed: int = 0                    # added to the scenario's seed
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "hover"
     seed: int = 1
@@ -86,6 +102,7 @@ class Scenario:
     )
     failures: tuple[FailureStep, ...] = ()
     faults: tuple[FaultStep, ...] = ()             # the team mission's ([[faults]]; sfly mission)
+    link_faults: tuple[LinkFaultStep, ...] = ()    # faulty links ([[link_faults]]; sfly faultproxy --scenario)
     params: dict = field(default_factory=dict)     # FCU parameters set at start, e.g. {SYS_FAILURE_EN = 1}
     world: str = ""                  # "" flat ground, no cameras; "firefighter" (generated from seed); a world folder
     world_margin_m: float = 10.0     # "firefighter": open ground around the area (24 m for 20 m views at its corners)
@@ -153,10 +170,10 @@ def _build(cls, data: dict, where: str):
         sub = {"origin": Origin, "sensors": SensorSwitches}.get(name) if cls is Scenario else None
         if sub is not None:
             kwargs[name] = _build(sub, value, f"{where}[{name}]")
-        elif cls is Scenario and name in ("plan", "failures", "faults"):
+        elif cls is Scenario and name in ("plan", "failures", "faults", "link_faults"):
             if not isinstance(value, list):
                 raise ScenarioError(f"{where}: {name} must be an array of tables ([[{name}]])")
-            item = {"plan": PlanStep, "failures": FailureStep, "faults": FaultStep}[name]
+            item = {"plan": PlanStep, "failures": FailureStep, "faults": FaultStep, "link_faults": LinkFaultStep}[name]
             kwargs[name] = tuple(_build(item, s, f"{where}[[{name}]] #{i + 1}") for i, s in enumerate(value))
         elif cls is Scenario and name == "cameras":
             if not isinstance(value, list):

@@ -341,3 +341,41 @@ def test_the_companion_link_cut_in_offboard_flight_trips_the_offboard_loss_fails
     assert after[0] == mode and "OFFBOARD" not in after, sorted(set(after))      # and it does not go back
     z = v.bridge.state.p_ned_m[2]
     assert (-z > 1.0) if mode == "HOLD" else (-z < 1.9)
+
+
+def test_faulty_links_come_from_a_scenario(tmp_path):
+    """`[[link_faults]]` in a scenario file: `sfly faultproxy --scenario` runs them, seeded with the
+    scenario's seed, and says what each did in one line."""
+    import os
+    rx, tx = _udp_pair()
+    listen = free_port()
+    scen = tmp_path / "faults.toml"
+    scen.write_text(f'seed = 4\n\n[[link_faults]]\nlisten = "udpin:127.0.0.1:{listen}"\n'
+                    f'to = "udpout:127.0.0.1:{rx.getsockname()[1]}"\nloss = 0.5\ncuts = [[30.0, 1.0]]\n')
+    p = subprocess.Popen(SFLY + ["faultproxy", "--scenario", str(scen), "--duration", "4"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        assert "faultproxy: 127.0.0.1:" in p.stdout.readline()
+        got = 0
+        for i in range(400):
+            tx.sendto(b"%d" % i, ("127.0.0.1", listen))
+            time.sleep(0.002)
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            try:
+                rx.recv(64)
+                got += 1
+            except socket.timeout:
+                break
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert 140 < got < 260, got
+    assert f"forward 400 in, {got} out, {400 - got} lost" in out, out
+    scen.write_text('[[link_faults]]\nlisten = "udpin:127.0.0.1:0"\nto = "tcp:127.0.0.1:9"\n')
+    r = subprocess.run(SFLY + ["faultproxy", "--scenario", str(scen)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1 and "[[link_faults]] #1" in r.stderr and r.stderr.count("\n") == 1, r.stderr

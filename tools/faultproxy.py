@@ -2,6 +2,7 @@
 
     sfly faultproxy --listen udpin:127.0.0.1:14560 --to udpout:127.0.0.1:14550 --loss 0.3 --seed 1
     sfly faultproxy --listen tcpin:127.0.0.1:4561 --to tcp:127.0.0.1:4560 --corrupt 0.01 --delay-ms 2
+    sfly faultproxy --scenario faults.toml          # every [[link_faults]] of the scenario
 
 It sits where a link would be: a node that would talk to `--to` talks to `--listen` instead
 (the GCS's UDP port, the HIL link's TCP port, the companion's, the ground link's), and every
@@ -344,10 +345,32 @@ def _cut(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"--cut {text!r}: expected START:DURATION in seconds, e.g. 10:5") from None
 
 
+def from_scenario(sc) -> list[FaultProxy]:
+    """A proxy for every [[link_faults]] of a scenario (common.config.LinkFaultStep), each seeded
+    with the scenario's seed plus its own."""
+    out = []
+    try:
+        for i, f in enumerate(sc.link_faults):
+            cuts = tuple((float(c[0]), float(c[1])) for c in f.cuts)
+            faults = LinkFaults(float(f.loss), float(f.duplicate), float(f.reorder), float(f.corrupt),
+                                float(f.delay_ms), float(f.jitter_ms), cuts)
+            out.append(FaultProxy(f.listen, f.to, faults, seed=sc.seed + int(f.seed)))
+    except (TypeError, ValueError, IndexError) as exc:
+        for p in out:
+            p.stop()
+        raise FaultError(f"[[link_faults]] #{i + 1}: {exc}") from None
+    except FaultError as exc:
+        for p in out:
+            p.stop()
+        raise FaultError(f"[[link_faults]] #{i + 1}: {exc}") from None
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sfly faultproxy", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--listen", required=True, help="where the node connects instead: udpin:HOST:PORT or tcpin:HOST:PORT")
-    ap.add_argument("--to", required=True, help="the node it stands for: udpout:HOST:PORT or tcp:HOST:PORT")
+    ap.add_argument("--listen", help="where the node connects instead: udpin:HOST:PORT or tcpin:HOST:PORT")
+    ap.add_argument("--to", help="the node it stands for: udpout:HOST:PORT or tcp:HOST:PORT")
+    ap.add_argument("--scenario", help="a scenario TOML file: a proxy for each of its [[link_faults]]")
     ap.add_argument("--loss", type=float, default=0.0, help="probability a datagram / chunk is dropped")
     ap.add_argument("--duplicate", type=float, default=0.0)
     ap.add_argument("--reorder", type=float, default=0.0)
@@ -359,29 +382,42 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
     args = ap.parse_args(argv)
+    from common.config import load_scenario
     from tools.cli import _Stop
     try:
-        faults = LinkFaults(args.loss, args.duplicate, args.reorder, args.corrupt, args.delay_ms, args.jitter_ms,
-                            tuple(args.cut))
-        proxy = FaultProxy(args.listen, args.to, faults, seed=args.seed)
-    except FaultError as exc:
+        if args.scenario:
+            if args.listen or args.to:
+                raise FaultError("--scenario or --listen/--to, not both")
+            proxies = from_scenario(load_scenario(args.scenario))
+            if not proxies:
+                raise FaultError(f"scenario {args.scenario} has no [[link_faults]]")
+        else:
+            if not (args.listen and args.to):
+                raise FaultError("--listen and --to name the link (or --scenario a file of [[link_faults]])")
+            faults = LinkFaults(args.loss, args.duplicate, args.reorder, args.corrupt, args.delay_ms, args.jitter_ms,
+                                tuple(args.cut))
+            proxies = [FaultProxy(args.listen, args.to, faults, seed=args.seed)]
+    except SflyError as exc:
         print(f"sfly faultproxy: error: {exc}", file=sys.stderr)
         return 1
     stop = _Stop()
-    proxy.start()
-    print(f"faultproxy: {args.listen} -> {args.to}", flush=True)
+    for p in proxies:
+        p.start()
+        print(f"faultproxy: {p.listen_addr[0]}:{p.port} -> {p.to_addr[0]}:{p.to_addr[1]}", flush=True)
     t_end = None if args.duration is None else time.monotonic() + args.duration
     try:
         while not stop() and (t_end is None or time.monotonic() < t_end):
             time.sleep(0.1)
     finally:
-        proxy.stop()
-    s = proxy.stats()
-    f, b = s["forward"], s["back"]
-    print(f"faultproxy: forward {f['packets']} in, {f['passed']} out, {f['lost']} lost, {f['corrupted']} corrupted, "
-          f"{f['duplicated']} duplicated, {f['reordered']} reordered, {f['cut']} cut; back {b['packets']} in, "
-          f"{b['passed']} out, {b['lost']} lost, {b['corrupted']} corrupted, {b['duplicated']} duplicated, "
-          f"{b['reordered']} reordered, {b['cut']} cut")
+        for p in proxies:
+            p.stop()
+    for p in proxies:
+        s = p.stats()
+        f, b = s["forward"], s["back"]
+        print(f"faultproxy: {p.port}: forward {f['packets']} in, {f['passed']} out, {f['lost']} lost, "
+              f"{f['corrupted']} corrupted, {f['duplicated']} duplicated, {f['reordered']} reordered, {f['cut']} cut; "
+              f"back {b['packets']} in, {b['passed']} out, {b['lost']} lost, {b['corrupted']} corrupted, "
+              f"{b['duplicated']} duplicated, {b['reordered']} reordered, {b['cut']} cut")
     return 0
 
 

@@ -337,6 +337,7 @@ def test_the_companion_link_cut_in_offboard_flight_trips_the_offboard_loss_fails
     assert offboard and offboard[0] < cut_at, "it flew offboard before the cut"
     switched = next(w for w, _, m in modes if w > cut_at and m != "OFFBOARD")
     assert 0.9 <= switched - cut_at <= 1.6, switched - cut_at               # COM_OF_LOSS_T = 1 s
+    print(f"\ncompanion link cut at {cut_at} s (wall): {mode} {switched - cut_at:.2f} s later")
     after = [m for w, _, m in modes if w >= switched]
     assert after[0] == mode and "OFFBOARD" not in after, sorted(set(after))      # and it does not go back
     z = v.bridge.state.p_ned_m[2]

@@ -4,6 +4,7 @@ once at the end (Rerun's columnar `send_columns`), so recording costs the loop l
 from __future__ import annotations
 
 import logging
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -11,16 +12,47 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+class Rows:
+    """Samples of `cols` values each, kept flat in a typed array (8 bytes a value: an hour of
+    100 Hz truth is 23 MB, where a list of tuples of Python floats took five times that).
+    List-like (len, truth value, iteration over rows, append, clear); np.asarray gives (n, cols)."""
+
+    def __init__(self, cols: int):
+        self.cols = cols
+        self._a = array("d")
+
+    def append(self, row) -> None:
+        if len(row) != self.cols:
+            raise ValueError(f"a row of {len(row)} values where {self.cols} are kept")
+        self._a.extend(map(float, row))
+
+    def clear(self) -> None:
+        del self._a[:]
+
+    def __len__(self) -> int:
+        return len(self._a) // self.cols
+
+    def __bool__(self) -> bool:
+        return len(self._a) > 0
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        a = np.frombuffer(self._a, dtype=float).reshape(-1, self.cols).copy() if self._a else np.zeros((0, self.cols))
+        return a if dtype is None else a.astype(dtype)
+
+    def __iter__(self):
+        return iter(map(tuple, np.asarray(self)))
+
+
 class VehicleRecord:
     def __init__(self, sysid: int, n_motors: int):
         self.sysid = sysid
         self.n_motors = n_motors
-        self.truth: list[tuple] = []          # t, px, py, pz, qw, qx, qy, qz
-        self.motors: list[tuple] = []         # t, u1..un
-        self.setpoints: list[tuple] = []      # t, x, y, z
+        self.truth = Rows(8)                  # t, px, py, pz, qw, qx, qy, qz
+        self.motors = Rows(1 + n_motors)      # t, u1..un
+        self.setpoints = Rows(4)              # t, x, y, z
 
     def add_truth(self, t_s: float, p_ned_m, q_wxyz) -> None:
-        self.truth.append((t_s, *map(float, p_ned_m), *map(float, q_wxyz)))
+        self.truth.append((t_s, *p_ned_m, *q_wxyz))
 
     def add_motors(self, t_s: float, u) -> None:
         self.motors.append((t_s, *u))
@@ -29,7 +61,7 @@ class VehicleRecord:
         self.setpoints.append((t_s, *p_ned_m))
 
     def truth_array(self) -> np.ndarray:
-        return np.array(self.truth, dtype=float).reshape(-1, 8)
+        return np.asarray(self.truth)
 
 
 def write_tum(path: Path, traj: np.ndarray, frame: str = "local NED") -> None:

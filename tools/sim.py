@@ -238,11 +238,12 @@ class Simulation:
                                       f"t = {self.t_us * 1e-6:.3f} s")
             if self.autopilot_gone:
                 break
-            if n % truth_every == 0:
+            k = self.t_us // us_per_exchange            # (the exchange's number: run() may be called per exchange)
+            if k % truth_every == 0:
                 for v in self.vehicles:
                     st = v.bridge.state
                     v.record.add_truth(self.t_us * 1e-6, st.p_ned_m, st.q_wxyz)
-            if n % motor_every == 0:
+            if k % motor_every == 0:
                 for v in self.vehicles:
                     v.record.add_motors(self.t_us * 1e-6, v.bridge.controls)
             for v in self.vehicles:
@@ -337,7 +338,7 @@ class Simulation:
 
 def hover_stats(truth: np.ndarray, setpoints: list) -> dict | None:
     """RMS position error while holding a constant setpoint for at least 5 s (after 3 s to settle)."""
-    if not setpoints or not len(truth):
+    if not len(setpoints) or not len(truth):
         return None
     sp = np.array(setpoints)
     # longest run of an unchanged setpoint

@@ -451,6 +451,8 @@ class ParamStore:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             data, why = None, f"not JSON: {exc.msg} at line {exc.lineno}"
+        except (ValueError, RecursionError) as exc:    # an integer of more digits than Python converts; deep nesting
+            data, why = None, f"not JSON we read: {type(exc).__name__}"
         else:
             why = "not a JSON object"
         if not isinstance(data, dict):
@@ -489,7 +491,10 @@ def _coerce(d: ParamDef, value) -> float | int:
         if not d.min <= value <= d.max:
             raise ParamValueError(f"{n}: {value} outside {d.min}..{d.max}{_unit(d)}")
         return value
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:                               # an integer beyond any float
+        raise ParamValueError(f"{n}: an integer beyond REAL32, outside {_fmt(d.min)}..{_fmt(d.max)}") from None
     if not d.min <= v <= d.max:
         # a bound sent as float32 is a hair off the double bound: accept what the wire cannot tell apart
         if _f32(d.min) <= _f32(v) <= _f32(d.max):

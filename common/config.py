@@ -121,19 +121,19 @@ class Scenario:
                 raise ScenarioError(f"rate {rate} Hz: must be positive")
         if self.physics_rate_hz % self.hil_rate_hz:
             raise ScenarioError(f"hil_rate_hz = {self.hil_rate_hz} must divide physics_rate_hz = {self.physics_rate_hz}")
-        if self.duration_s is not None and self.duration_s <= 0:
+        if self.duration_s is not None and not self.duration_s > 0:
             raise ScenarioError(f"duration_s = {self.duration_s}: must be positive")
         for step in self.plan:
             if step.command not in PlanStep.COMMANDS:
-                raise ScenarioError(f"plan: unknown command '{step.command}' (known: {', '.join(PlanStep.COMMANDS)})")
+                raise ScenarioError(f"plan: unknown command {step.command!r} (known: {', '.join(PlanStep.COMMANDS)})")
         for f in self.failures:
             if f.type not in FailureStep.TYPES:
-                raise ScenarioError(f"failures: unknown type '{f.type}' (known: {', '.join(FailureStep.TYPES)})")
+                raise ScenarioError(f"failures: unknown type {f.type!r} (known: {', '.join(FailureStep.TYPES)})")
             if not isinstance(f.motor, int) or f.motor < 0:
                 raise ScenarioError(f"failures: motor {f.motor!r} must be 1..n or 0 for all")
         for f in self.faults:
             if f.kind not in FaultStep.KINDS:
-                raise ScenarioError(f"faults: unknown kind '{f.kind}' (known: {', '.join(FaultStep.KINDS)})")
+                raise ScenarioError(f"faults: unknown kind {f.kind!r} (known: {', '.join(FaultStep.KINDS)})")
             if isinstance(f.vehicle, bool) or not isinstance(f.vehicle, int) or f.vehicle < 1:
                 raise ScenarioError(f"faults: vehicle {f.vehicle!r} must be 1..N")
             if not (f.t_s >= 0 and f.duration_s > 0 and math.isfinite(f.t_s) and math.isfinite(f.duration_s)):
@@ -164,7 +164,7 @@ def _build(cls, data: dict, where: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ScenarioError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
+        raise ScenarioError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(fields)})")
     kwargs = {}
     for name, value in data.items():
         sub = {"origin": Origin, "sensors": SensorSwitches}.get(name) if cls is Scenario else None
@@ -191,7 +191,8 @@ def _build(cls, data: dict, where: str):
         raise ScenarioError(f"{where}: {exc}") from None
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
-        expect = {"int": int, "float": (int, float), "bool": bool, "str": str}.get(str(f.type))
+        expect = {"int": int, "float": (int, float), "float | None": (int, float, type(None)), "bool": bool,
+                  "str": str}.get(str(f.type))
         if expect is not None and (not isinstance(v, expect) or (expect is int and isinstance(v, bool))):
             raise ScenarioError(f"{where}: {f.name} = {v!r} must be of type {f.type}")
     return obj
@@ -202,11 +203,17 @@ def load_scenario(path: str | Path | None) -> Scenario:
         return Scenario().validate()
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"scenario file {p} not found") from None
+    except OSError as exc:
+        raise ScenarioError(f"scenario file {p}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"scenario file {p}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario file {p}: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"scenario file {p}: arrays or tables nested too deeply") from None
     data.setdefault("name", p.stem)
     world = data.get("world")
     if isinstance(world, str) and world not in ("",) + Scenario.WORLDS and not Path(world).is_absolute():

@@ -148,6 +148,18 @@ def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
     return frame
 
 
+def crc_ok(frame: bytearray) -> bool:
+    """Whether a whole MAVLink 1 or 2 frame (signed or not) passes its CRC, CRC_EXTRA included (so
+    its message id is known): what ``MAVLink.decode`` checks first, at a fraction of the cost."""
+    v2 = frame[0] == _MAGIC_V2
+    msgid = frame[7] | frame[8] << 8 | frame[9] << 16 if v2 else frame[5]
+    cls = mavlink.mavlink_map.get(msgid)
+    end = (10 if v2 else 6) + frame[1]
+    if cls is None or len(frame) < end + 2:
+        return False
+    return _crc16(bytes((cls.crc_extra,)), _crc16(bytes(frame[1:end]), 0xFFFF)) == frame[end] | frame[end + 1] << 8
+
+
 def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
     """The message ``MAVLink.decode(frame)`` returns for a whole unsigned MAVLink 2 frame whose
     CRC checks; None for anything else (pymavlink then decodes it, or says why not)."""

@@ -14,15 +14,18 @@ SigningState), and incoming frames that pass their CRC are verified here before
 they are returned. Unsigned frames of types outside cfg.accept_unsigned and
 replayed / too old ones are dropped and counted; they are real frames, skipped
 whole. A frame whose signature does not verify is counted and dropped (unless
-its type is accepted unsigned); the CRC does not cover the signature, so a frame
-cut short inside its signature block passes its CRC with the next frame's first
-bytes as its signature: unless a frame follows right after it, the scan resumes
-at the first magic byte inside its signature block.
+its type is accepted unsigned).
 A verified message has get_signed() True and get_link_id() set. A SETUP_SIGNING
 ends a receive() batch, so the frames behind it are verified with the key it may
 set. Without signing, signed frames are delivered unverified, as pymavlink and
 the C library do without a key. The tlog never gets signature blocks or
 SETUP_SIGNING keys (signing.frame_for_log).
+
+The CRC does not cover a signed frame's signature block, so a frame cut short
+inside that block passes its CRC with the next frame's first bytes as its
+signature (and verifies, if the bytes it lost are the ones the next frame begins
+with): unless a whole frame follows right after a signed frame, signing on or
+off, the scan resumes at the first magic byte inside its signature block.
 
 Counters:
     rx_messages       good messages returned by receive()
@@ -48,8 +51,7 @@ from pymavlink.dialects.v20 import development as mavlink
 from common import mavcodec
 from common.errors import SflyError
 from common.links import Link
-from common.signing import (BAD_SIGNATURE, DELIVER, VERIFIED, SigningConfig, SigningCounters, SigningState,
-                            frame_for_log)
+from common.signing import DELIVER, VERIFIED, SigningConfig, SigningCounters, SigningState, frame_for_log
 from common.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -261,12 +263,14 @@ class MavEndpoint:
                 continue
             if n - start < size:
                 if start < sig_until:
-                    # a start found inside a badly signed frame's signature block, not complete
-                    # yet: if a whole frame begins where that frame ended, the start was a byte of
-                    # its signature, and waiting would hold the whole frame back
-                    nxt = search(buf, sig_until)
-                    if nxt is not None and self._whole_frame_at(buf, nxt.start()):
-                        pos = nxt.start()
+                    # a start found inside a signed frame's signature block (see below), not complete
+                    # yet: if a whole frame begins after it (inside that block or where the frame
+                    # ended), the start was a byte of the signature, and waiting would hold that
+                    # whole frame back
+                    nxt = self._whole_frame_after(buf, start + 1, sig_until)
+                    if nxt is not None:
+                        garbage += max(0, nxt - max(start, bad_until))
+                        pos = nxt
                         continue
                 break                                      # wait for the rest
             frame = buf[start:start + size]
@@ -289,16 +293,18 @@ class MavEndpoint:
                 continue
             pos = start + size
             msgid = msg._header.msgId
+            if frame[0] == MAGIC_V2 and frame[2] & _SIGNED and not (
+                    pos < n and buf[pos] in _MAGICS and self._whole_frame_at(buf, pos)):
+                # a signed frame and no whole frame after it: it may have been cut short inside its
+                # signature block, which the CRC does not cover (and still verify, if the bytes it
+                # lost are the ones the next frame begins with), so the next frame may begin there
+                inside = search(buf, pos - _SIGNATURE_LEN, pos)
+                if inside is not None:
+                    bad_until = max(bad_until, pos)
+                    sig_until = max(sig_until, pos)
+                    pos = inside.start()
             if signing is not None:
                 verdict = signing.check(frame, msgid)
-                if verdict & BAD_SIGNATURE and not (pos < n and buf[pos] in _MAGICS):
-                    # not followed by a frame: maybe cut short inside its signature block, which
-                    # the CRC does not cover, so the next frame may begin in that block
-                    inside = search(buf, pos - _SIGNATURE_LEN, pos)
-                    if inside is not None:
-                        bad_until = max(bad_until, pos)
-                        sig_until = max(sig_until, pos)
-                        pos = inside.start()
                 if not verdict & DELIVER:                  # counted by its reason in the SigningCounters
                     log.debug("%s: dropped %s: unsigned, badly signed or old", self.link.url, msg.get_type())
                     continue
@@ -317,16 +323,25 @@ class MavEndpoint:
         self.rx_bad_crc += bad
         return out
 
+    def _whole_frame_after(self, buf: bytearray, lo: int, until: int) -> int | None:
+        """Where the first whole frame begins among the magic bytes of buf[lo:] up to `until`
+        and the first one after it; None if none does."""
+        found = _MAGIC.search(buf, lo)
+        while found is not None:
+            k = found.start()
+            if self._whole_frame_at(buf, k):
+                return k
+            if k >= until:
+                return None
+            found = _MAGIC.search(buf, k + 1)
+        return None
+
     def _whole_frame_at(self, buf: bytearray, k: int) -> bool:
-        """Whether a complete frame that decodes (CRC and all) begins at buf[k]."""
+        """Whether a complete frame whose CRC checks begins at buf[k]."""
         size = _frame_size(buf, k)
         if size in (_NOT_YET, _NOISE) or len(buf) - k < size:
             return False
-        try:
-            msg = self._decoder.decode(buf[k:k + size])
-        except Exception:
-            return False
-        return not isinstance(msg, (mavlink.MAVLink_unknown, mavlink.MAVLink_bad_data))
+        return mavcodec.crc_ok(buf[k:k + size])
 
     # ------------------------------------------------------------------ misc
     def stats(self) -> dict[str, int | str]:

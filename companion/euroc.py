@@ -100,6 +100,7 @@ IMU_DIR = "imu0"
 GT_DIR = "state_groundtruth_estimate0"
 TUM_NAME = "groundtruth.tum"
 _CAM_NAME = re.compile(r"cam\d+")
+MAX_IMAGE_PIXELS = 4096 * 4096      # a frame larger than any camera's is refused before it is decoded
 
 BODY_COMMENT = "sfly-hil simulated AscTec FireFly hexacopter"
 GT_COMMENT = ("sfly-hil simulation truth: pose of the body FRD in the local NED frame (z down, "
@@ -295,10 +296,12 @@ def ns_to_seconds_text(t_ns: int) -> str:
 
 def seconds_text_to_ns(text: str) -> int:
     """Inverse of ns_to_seconds_text, exact for up to 9 decimals (no float on the way)."""
-    m = re.fullmatch(r"([-+]?)(\d*)(?:\.(\d{0,9}))?", text.strip())
-    if not m or not (m.group(2) or m.group(3)):
-        raise EurocError(f"{text!r} is not a time in seconds with at most 9 decimals")
+    m = re.fullmatch(r"([-+]?)([0-9]*)(?:\.([0-9]{0,9}))?", text.strip())
+    if not m or not (m.group(2) or m.group(3)) or len(m.group(2)) > 10:
+        raise EurocError(f"{text[:40]!r} is not a time in seconds with at most 9 decimals")
     ns = int(m.group(2) or 0) * 1_000_000_000 + int((m.group(3) or "").ljust(9, "0"))
+    if ns > _INT64_MAX:
+        raise EurocError(f"{text!r} seconds is beyond int64 nanoseconds")
     return -ns if m.group(1) == "-" else ns
 
 
@@ -690,6 +693,8 @@ def load_image(path: Path | str) -> np.ndarray:
     path = Path(path)
     try:
         with Image.open(path) as im:
+            if im.width * im.height > MAX_IMAGE_PIXELS:     # decoding allocates what the header says
+                raise EurocError(f"{path}: a {im.width} x {im.height} image, more than {MAX_IMAGE_PIXELS} px")
             im.load()
             mode = im.mode
             if mode in ("L", "P", "1", "LA"):
@@ -700,8 +705,8 @@ def load_image(path: Path | str) -> np.ndarray:
                 raise EurocError(f"{path}: a {mode} image, not an 8-bit mono or colour PNG")
     except FileNotFoundError:
         raise EurocError(f"{path}: missing PNG") from None
-    except (UnidentifiedImageError, OSError) as e:
-        raise EurocError(f"{path}: not a readable image ({e})") from None
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as e:
+        raise EurocError(f"{path}: not a readable image ({' '.join(str(e).split())[:200]})") from None
     return np.ascontiguousarray(arr, dtype=np.uint8)
 
 
@@ -713,11 +718,17 @@ def _lines(path: Path) -> Iterator[tuple[int, str]]:
         f = open(path, encoding="utf-8-sig", newline=None)  # noqa: SIM115 (with f below)
     except FileNotFoundError:
         raise EurocError(f"{path}: missing") from None
+    except OSError as exc:
+        raise EurocError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    lineno = 0
     with f:
-        for lineno, line in enumerate(f, 1):
-            s = line.strip()
-            if s and not s.startswith("#"):
-                yield lineno, s
+        try:
+            for lineno, line in enumerate(f, 1):
+                s = line.strip()
+                if s and not s.startswith("#"):
+                    yield lineno, s
+        except UnicodeDecodeError:
+            raise EurocError(f"{path}:{lineno + 1}: not UTF-8 text") from None
 
 
 def _csv_rows(path: Path, counts: Sequence[int], what: str) -> Iterator[tuple[int, list[str]]]:
@@ -731,12 +742,15 @@ def _csv_rows(path: Path, counts: Sequence[int], what: str) -> Iterator[tuple[in
         yield lineno, fields
 
 
-_INT = re.compile(r"[-+]?\d+")
+_INT = re.compile(r"[-+]?[0-9]{1,19}")
+_INT64_MAX = 2**63 - 1
 
 
 def _int_ns(tok: str, path: Path, lineno: int) -> int:
     if not _INT.fullmatch(tok):
-        raise EurocError(f"{path}:{lineno}: timestamp {tok!r} is not an integer number of nanoseconds")
+        raise EurocError(f"{path}:{lineno}: timestamp {tok[:40]!r} is not an integer number of nanoseconds")
+    if abs(int(tok)) > _INT64_MAX:
+        raise EurocError(f"{path}:{lineno}: timestamp {tok} ns is beyond int64")
     return int(tok)
 
 
@@ -787,6 +801,10 @@ def _load_yaml(path: Path) -> dict:
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise EurocError(f"{path}: missing") from None
+    except OSError as exc:
+        raise EurocError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise EurocError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     text = _DIRECTIVE.sub("", text.replace("\r\n", "\n").replace("\r", "\n"))
     try:
         data = yaml.load(text, Loader=_Loader)
@@ -795,6 +813,8 @@ def _load_yaml(path: Path) -> dict:
         where = f":{mark.line + 1}" if mark is not None else ""
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
         raise EurocError(f"{path}{where}: not valid YAML ({problem})") from None
+    except RecursionError:
+        raise EurocError(f"{path}: YAML nested too deeply") from None
     if not isinstance(data, dict):
         raise EurocError(f"{path}: not a YAML mapping of sensor fields")
     return data
@@ -811,7 +831,7 @@ def _yaml_floats(v, n: int | None, key: str, path: Path) -> tuple[float, ...]:
         raise EurocError(f"{path}: '{key}' must be a list of numbers")
     try:
         out = tuple(float(x) for x in v)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):       # OverflowError: an integer beyond any float
         raise EurocError(f"{path}: '{key}' must be a list of numbers") from None
     if n is not None and len(out) != n:
         raise EurocError(f"{path}: '{key}' must have {n} numbers, has {len(out)}")
@@ -821,8 +841,8 @@ def _yaml_floats(v, n: int | None, key: str, path: Path) -> tuple[float, ...]:
 def _yaml_float(v, key: str, path: Path) -> float:
     try:
         return float(v)
-    except (TypeError, ValueError):
-        raise EurocError(f"{path}: '{key}' must be a number, got {v!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise EurocError(f"{path}: '{key}' must be a number, got {v!r:.40}") from None
 
 
 def _yaml_T_BS(d: dict, path: Path) -> np.ndarray:
@@ -921,7 +941,11 @@ class EurocReader:
         for lineno, (t_tok, name) in _csv_rows(csv_path, (2,), "2 fields (timestamp [ns], filename)"):
             t = _int_ns(t_tok, csv_path, lineno)
             png = d / "data" / name
-            if not png.is_file():
+            try:
+                present = png.is_file()
+            except OSError as exc:                          # a name too long, ...
+                raise EurocError(f"{csv_path}:{lineno}: {name[:40]!r}: {exc.strerror or exc}") from None
+            if not present:
                 raise EurocError(f"{csv_path}:{lineno}: {png} is missing (frame at {t} ns)")
             yield t, png
 

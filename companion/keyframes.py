@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import io
 import math
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +96,7 @@ class KeyframeRecord:
     @classmethod
     def from_bytes(cls, data: bytes, what: str = "keyframe") -> KeyframeRecord:
         try:
+            _check_archive(data)
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 f = {k: z[k] for k in z.files}
         except Exception as exc:                    # zipfile, ValueError, EOFError: not an npz we wrote
@@ -110,8 +112,27 @@ class KeyframeRecord:
                        accel_body_mps2=f.get("accel_body_mps2"))
         except KeyError as exc:
             raise KeyframeError(f"{what}: keyframe record has no field {exc}") from None
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:       # OverflowError: int(inf)
             raise KeyframeError(f"{what}: {exc}") from None
+
+
+def _check_archive(data: bytes) -> None:
+    """ValueError unless the record unpacks to no more than its own size, as np.savez's stored
+    members do: a compressed member of a few kB may unpack to gigabytes, and numpy allocates
+    what an array header claims before it reads a byte of it."""
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        members = zf.infolist()
+        if sum(m.file_size for m in members) > len(data):
+            raise ValueError(f"its members unpack to more than its {len(data)} bytes")
+        for m in members:
+            with zf.open(m) as f:
+                version = np.lib.format.read_magic(f)
+                if version not in ((1, 0), (2, 0)):
+                    raise ValueError(f"{m.filename}: npy format version {version}")
+                fmt = np.lib.format
+                shape, _, dtype = (fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0)(f)
+                if math.prod(shape) * dtype.itemsize > m.file_size:
+                    raise ValueError(f"{m.filename}: an array of shape {shape} in {m.file_size} bytes")
 
 
 def _check(r: KeyframeRecord) -> None:

@@ -215,7 +215,13 @@ def min_snap(waypoints_ned_m, *, yaw_rad: Sequence[float] | None = None, speed_m
             raise TrajectoryError(f"need {len(w) - 1} positive segment times, got {list(T)}")
     stops = corner_stops(w, corner_deg) if len(w) > 2 else np.zeros(0, dtype=bool)
     for _ in range(30):
-        traj = _build(w, yaw, T, stops)
+        try:
+            traj = _build(w, yaw, T, stops)
+        except np.linalg.LinAlgError:
+            traj = None
+        if traj is None or not np.all(np.isfinite(traj.coeffs)):   # distances or times beyond float64's reach
+            raise TrajectoryError(f"no trajectory through waypoints {np.max(np.abs(w)):.3g} m out in segments of "
+                                  f"up to {np.max(T):.3g} s")
         s = traj.sample(np.linspace(0.0, traj.duration_s, 400))
         v_peak = float(np.max(np.linalg.norm(s.v_ned_mps, axis=1)))
         a_peak = float(np.max(np.linalg.norm(s.a_ned_mps2, axis=1)))
@@ -548,10 +554,7 @@ def read_plan_file(path: Path) -> list:
     """A QGroundControl .plan (JSON, SimpleItem entries) or a WPL 110 text file as MissionItems."""
     from autopilot.mission import MissionItem
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise TrajectoryError(f"cannot read {path}: {exc.strerror or exc}") from None
+    text = _read_text(path)
     items = []
     if text.lstrip().startswith("QGC WPL"):
         for n, line in enumerate(text.splitlines()[1:], start=2):
@@ -563,31 +566,42 @@ def read_plan_file(path: Path) -> list:
             try:
                 seq, cur, frame, cmd = int(f[0]), int(f[1]), int(f[2]), int(f[3])
                 p1, p2, p3, p4, x, y, z = (float(v) for v in f[4:11])
-                auto = int(float(f[11]))
-            except ValueError:
+                items.append(_item(MissionItem, seq, frame, cmd, p1, p2, p3, p4, x, y, z, int(float(f[11])), cur))
+            except (ValueError, OverflowError):              # OverflowError: int(inf), degrees * 1e7 beyond float
                 raise TrajectoryError(f"{path}:{n}: not a WPL mission line") from None
-            items.append(_item(MissionItem, seq, frame, cmd, p1, p2, p3, p4, x, y, z, auto, cur))
         # WPL's first line is the home position, not a mission item
         return [i for i in items if i.seq != 0] or items
     try:
         plan = json.loads(text)
         entries = plan["mission"]["items"]
-    except (ValueError, KeyError, TypeError):
+        if not isinstance(entries, list):
+            raise TypeError("mission.items is not a list")
+    except (ValueError, KeyError, TypeError, RecursionError):
         raise TrajectoryError(f"{path}: neither a QGroundControl .plan (JSON with mission.items) nor a WPL file") \
             from None
     for seq, e in enumerate(entries):
         if not isinstance(e, dict) or e.get("type") != "SimpleItem":
             kind = e.get("complexItemType", e.get("type")) if isinstance(e, dict) else type(e).__name__
-            raise TrajectoryError(f"{path}: mission item {seq} is a {kind}; only SimpleItem is supported")
+            raise TrajectoryError(f"{path}: mission item {seq} is a {str(kind)[:40]!r}; only SimpleItem is supported")
         try:
             params = [math.nan if v is None else float(v) for v in e["params"]]
-            cmd, frame = int(e["command"]), int(e["frame"])
-        except (KeyError, TypeError, ValueError):
-            raise TrajectoryError(f"{path}: mission item {seq} has no command, frame and seven params") from None
-        if len(params) != 7:
-            raise TrajectoryError(f"{path}: mission item {seq} has {len(params)} params, not 7")
-        items.append(_item(MissionItem, seq, frame, cmd, *params, int(e.get("autoContinue", True))))
+            if len(params) != 7:
+                raise TrajectoryError(f"{path}: mission item {seq} has {len(params)} params, not 7")
+            items.append(_item(MissionItem, seq, int(e["frame"]), int(e["command"]), *params,
+                               int(e.get("autoContinue", True))))
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise TrajectoryError(f"{path}: mission item {seq} has no command, frame and seven params "
+                                  "(numbers a mission item holds)") from None
     return items
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise TrajectoryError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise TrajectoryError(f"{path}: not UTF-8 text (byte {exc.start})") from None
 
 
 def _item(MissionItem, seq, frame, cmd, p1, p2, p3, p4, x, y, z, auto=1, current=0):
@@ -608,10 +622,7 @@ def _item(MissionItem, seq, frame, cmd, p1, p2, p3, p4, x, y, z, auto=1, current
 def read_waypoint_csv(path: Path, speed_mps: float = 2.0) -> Waypoints:
     """CSV rows `north_m, east_m, down_m[, yaw_deg]` (a header line and # comments allowed)."""
     rows = []
-    try:
-        lines = Path(path).read_text().splitlines()
-    except OSError as exc:
-        raise TrajectoryError(f"cannot read {path}: {exc.strerror or exc}") from None
+    lines = _read_text(Path(path)).splitlines()
     for n, line in enumerate(lines, start=1):
         s = line.split("#", 1)[0].strip()
         if not s:

@@ -57,6 +57,8 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import re
 import selectors
 import socket
 import struct
@@ -70,7 +72,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.errors import SflyError
-from common.framelink import skip_to_magic
+from common.framelink import MAX_PIXELS, skip_to_magic
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +88,11 @@ POSE_FORMAT = struct.Struct("<qB3xI16d36d16d")
 POSE_ACCEPTED, POSE_REFUSED, POSE_DROPPED = 0, 1, 2     # dropped: the ground station fell behind
 HEARTBEAT_S = 1.0
 CLOCK_STEP_S = 0.05
+VEHICLE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")     # a folder name on the ground station
+CAMERA_NAME = re.compile(r"cam[0-9]{1,3}")                       # EuRoC's camera folder name
+# what a payload's JSON may fail with: not UTF-8 or JSON, missing keys, wrong types, values no
+# number can hold (int(inf)), nesting deeper than the decoder recurses
+_BAD_JSON = (KeyError, TypeError, ValueError, OverflowError, RecursionError)
 
 
 class LinkError(SflyError):
@@ -173,19 +180,23 @@ class Hello:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> Hello:
+        """The HELLO, every field checked: the vehicle's name becomes a folder name on the ground
+        station and its cameras become EuRoC cameras there."""
         try:
-            d = json.loads(data.decode())
+            d = _json_object(data)
             cams = [d["camera"], *d.get("stereo", [])]
             if len(cams) not in (1, 3):
                 raise ValueError("stereo needs two cameras")
             for cam in cams:
-                for k in ("name", "width", "height", "intrinsics", "distortion", "T_body_cam"):
-                    cam[k]
-                if len(cam["intrinsics"]) != 4 or len(cam["T_body_cam"]) != 16:
-                    raise ValueError("camera intrinsics need 4 figures and T_body_cam 16")
-            return cls(str(d["vehicle"]), int(d["sysid"]), cams[0], tuple(cams[1:]))
-        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-            raise LinkError(f"HELLO: not a vehicle's hello ({type(exc).__name__}: {exc})") from None
+                _check_camera(cam)
+            vehicle, sysid = d["vehicle"], int(d["sysid"])
+            if not isinstance(vehicle, str) or not VEHICLE_NAME.fullmatch(vehicle):
+                raise ValueError(f"vehicle name {vehicle!r:.40} is not a plain name (mav1, ...)")
+            if not 1 <= sysid <= 255:
+                raise ValueError(f"sysid {sysid} outside 1..255")
+            return cls(vehicle, sysid, cams[0], tuple(cams[1:]))
+        except _BAD_JSON as exc:
+            raise LinkError(f"HELLO: not a vehicle's hello ({type(exc).__name__}: {_one_line(exc)})") from None
 
     @staticmethod
     def camera_dict(info) -> dict:
@@ -259,22 +270,28 @@ class ImageFrame:
             (n,) = struct.unpack_from("<I", data)
             if not 0 < n <= len(data) - 4:
                 raise ValueError(f"header of {n} bytes in a payload of {len(data)}")
-            d = json.loads(data[4:4 + n].decode())
+            d = _json_object(data[4:4 + n])
             T = d["T_world_cam0"]
             if T is not None:
                 T = np.asarray(T, float).reshape(4, 4)
                 if not np.all(np.isfinite(T)):
                     raise ValueError("T_world_cam0 not finite")
             png = bytes(data[4 + n:])
-            if not png.startswith(b"\x89PNG\r\n\x1a\n"):
+            if not png.startswith(b"\x89PNG\r\n\x1a\n") or png[12:16] != b"IHDR":
                 raise ValueError("not a PNG image")
+            w, h = struct.unpack_from(">II", png, 16)       # decoding allocates what the header says
+            if w * h > MAX_PIXELS:
+                raise ValueError(f"a PNG of {w} x {h} px, more than {MAX_PIXELS}")
             return cls(str(d["camera"]), int(d["t_ns"]), png, T)
-        except (struct.error, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-            raise LinkError(f"IMAGE: not a camera frame ({type(exc).__name__}: {exc})") from None
+        except (struct.error, *_BAD_JSON) as exc:
+            raise LinkError(f"IMAGE: not a camera frame ({type(exc).__name__}: {_one_line(exc)})") from None
 
     def image(self) -> np.ndarray:
         import cv2
-        img = cv2.imdecode(np.frombuffer(self.png, np.uint8), cv2.IMREAD_UNCHANGED)
+        try:
+            img = cv2.imdecode(np.frombuffer(self.png, np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error:                                   # OpenCV refuses some broken headers itself
+            img = None
         if img is None or img.ndim != 2 or img.dtype != np.uint8:
             raise LinkError(f"IMAGE {self.camera} at {self.t_ns} ns: not an 8-bit grey PNG")
         return img
@@ -303,7 +320,7 @@ class Plan:
     @classmethod
     def from_bytes(cls, data: bytes) -> Plan:
         try:
-            d = json.loads(data.decode())
+            d = _json_object(data)
             w = np.asarray(d["waypoints_ned_m"], float).reshape(-1, 3)
             if not len(w) or not np.all(np.isfinite(w)):
                 raise ValueError("no finite waypoints")
@@ -315,10 +332,46 @@ class Plan:
             climb = d.get("climb_mps")
             if climb is not None and not 0.0 < float(climb) <= 10.0:
                 raise ValueError(f"climb rate {climb} m/s out of (0, 10]")
-            return cls(int(d["id"]), str(d["kind"]), int(d["due_ns"]), w, float(d["yaw_rad"]), speed,
+            yaw = float(d["yaw_rad"])
+            if not math.isfinite(yaw):
+                raise ValueError(f"yaw {yaw} rad")
+            return cls(int(d["id"]), str(d["kind"]), int(d["due_ns"]), w, yaw, speed,
                        int(d.get("land_ns", -1)), "map", None if climb is None else float(climb))
-        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-            raise LinkError(f"PLAN: not a plan ({type(exc).__name__}: {exc})") from None
+        except _BAD_JSON as exc:
+            raise LinkError(f"PLAN: not a plan ({type(exc).__name__}: {_one_line(exc)})") from None
+
+
+def _json_object(data: bytes) -> dict:
+    d = json.loads(data.decode())
+    if not isinstance(d, dict):
+        raise TypeError(f"a JSON {type(d).__name__}, not an object")
+    return d
+
+
+def _check_camera(cam) -> None:
+    """A HELLO camera: a EuRoC camera name, a size in pixels, 4 intrinsics, 4 distortion
+    coefficients, 16 figures of T_body_cam, a positive rate if given; all numbers finite."""
+    if not isinstance(cam, dict):
+        raise TypeError(f"a camera is a JSON {type(cam).__name__}, not an object")
+    if not isinstance(cam["name"], str) or not CAMERA_NAME.fullmatch(cam["name"]):
+        raise ValueError(f"camera name {cam['name']!r:.40} (cam0, cam1, ...)")
+    for k in ("width", "height"):
+        if isinstance(cam[k], bool) or not isinstance(cam[k], int) or not 0 < cam[k] <= 65535:
+            raise ValueError(f"camera {k} {cam[k]!r:.40}")
+    for k, n in (("intrinsics", 4), ("distortion", 4), ("T_body_cam", 16)):
+        v = cam[k]
+        if not isinstance(v, list) or len(v) != n or not all(_finite(x) for x in v):
+            raise ValueError(f"camera {k} needs {n} finite numbers")
+    if "rate_hz" in cam and not (_finite(cam["rate_hz"]) and cam["rate_hz"] > 0):
+        raise ValueError(f"camera rate_hz {cam['rate_hz']!r:.40}")
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:200]
 
 
 # ------------------------------------------------------------------------------- URLs

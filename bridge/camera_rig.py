@@ -65,6 +65,7 @@ class CameraRig:
         self._jobs: deque | None = None                   # worker: (model index, t_open, t_close, poses)
         self._wake = threading.Event()
         self._worker: threading.Thread | None = None
+        self._stop = False
         self._wall_of = None
         warm_up(renderer)                                 # compile now, not inside the first frame
 
@@ -182,16 +183,13 @@ def _render_thread_setup() -> None:
     about 20 ms a cam0 frame, the camera budget, without a second core to share with the rest),
     under SCHED_FIFO below the exchange loop's priority when the OS allows it, so that a frame
     is handed over a render's time after its exposure whatever else runs."""
-    import os
+    from bridge.hil import thread_fifo
     try:
         import numba
         numba.set_num_threads(1)
     except Exception:                       # (numba's threading layer may refuse: it renders as it is)
         pass
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RENDER_PRIORITY))
-    except (AttributeError, PermissionError, OSError):
-        pass                                # the bridge has said so once for its exchange loop
+    thread_fifo(RENDER_PRIORITY)            # (refused: the bridge has said so once for its exchange loop)
 
 
 def frame_link_sink(sender, rig: CameraRig) -> FrameSink:

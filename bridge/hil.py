@@ -117,21 +117,19 @@ def check_link_capacity(cfg: BridgeConfig, baud: int | None, airframe: Airframe)
 
 
 
-def _realtime_priority(on: bool) -> bool:
-    """The calling thread (the free-running exchange loop) under SCHED_FIFO, as a real-time
-    simulator's pacing thread should be, when the OS allows it (root or CAP_SYS_NICE); said once
-    and carried on without it otherwise. `on=False` puts it back. True if it is now FIFO."""
+def thread_fifo(priority: int | None) -> bool:
+    """The calling thread under SCHED_FIFO at `priority` (None: back to SCHED_OTHER), as a
+    real-time simulator's pacing and rendering threads should be, when the OS allows it (root or
+    CAP_SYS_NICE). True if the policy was set."""
     try:
-        if on:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
-        else:
+        if priority is None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        return on
-    except (AttributeError, PermissionError, OSError) as exc:
-        if on:
-            log.warning("--realtime: the exchange loop runs without real-time priority (SCHED_FIFO refused: %s); "
-                        "late exchanges are likelier on a busy machine", exc)
+        else:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, PermissionError, OSError):
         return False
+
 
 class HilBridge:
     """One vehicle's world: JSBSim, sensors, and the HIL exchange with its autopilot."""
@@ -172,10 +170,6 @@ class HilBridge:
         self.free_running = False                      # --realtime
         self.late_exchanges = 0                        # --realtime: exchanges sent more than a period late
         self.worst_late_s = 0.0
-        self.late_frames = 0                           # --realtime: camera frames more than a frame period late
-        self.frames_sent_rt = 0                        # --realtime: frames rendered and handed over
-        self.frames_dropped_rt = 0                     # --realtime: frames not rendered, the renderer behind
-        self.worst_frame_late_s = 0.0
         self._pending: list = []
         self._sent_wall = 0.0
         self._silent_since_wall: float | None = None
@@ -305,9 +299,8 @@ class HilBridge:
         self.imu = Imu(self.airframe.sensors.imu, hz, np.random.default_rng(self._imu_seed), self.cfg.sensors.noise)
 
     def _on_controls(self, msg) -> None:
-        if self.free_running:
-            pass                               # real time: the latest answer stands, whatever exchange it was for
-        elif not self.awaiting or msg.time_usec != self.t_us:
+        # (free-running, the latest answer stands, whatever exchange it was for)
+        if not self.free_running and (not self.awaiting or msg.time_usec != self.t_us):
             self.stale_controls += 1           # an answer to an exchange already done (a repeat's second answer)
             if self.lockstep is None:
                 self.lockstep = bool(msg.flags & LOCKSTEP_FLAG)    # a booting PX4's late answer says which it is
@@ -377,7 +370,10 @@ class HilBridge:
         rig = self.cameras
         if rig is not None:                    # rendering off the exchange's thread
             rig.start_worker(lambda t_s: t0_wall + t_s - t0_sim_us * 1e-6)
-        fifo = _realtime_priority(True)         # (after the worker started: it keeps the normal policy)
+        fifo = thread_fifo(REALTIME_PRIORITY)   # (after the worker started: it sets its own)
+        if not fifo:
+            log.warning("--realtime: the exchange loop runs without real-time priority (SCHED_FIFO refused); "
+                        "late exchanges are likelier on a busy machine")
         try:
             while (end_us is None or self.t_us < end_us) and not should_stop():
                 due = t0_wall + (self.t_us - t0_sim_us) * 1e-6
@@ -398,12 +394,9 @@ class HilBridge:
                 self.advance()
         finally:
             if fifo:
-                _realtime_priority(False)
+                thread_fifo(None)
             if rig is not None:
                 rig.stop_worker()
-                self.late_frames, self.frames_dropped_rt = rig.late, rig.dropped
-                self.frames_sent_rt = sum(rig.frames.values())
-                self.worst_frame_late_s = rig.worst_late_s
 
     def _await_peer(self, should_stop, give_up_after_s: float | None) -> bool:
         """Until the link has a peer (a TCP client connected, a first datagram), reading what it
@@ -472,7 +465,6 @@ class HilBridge:
             self._run_realtime(duration_s, should_stop, on_advance)
             return
         period_s = 1.0 / self.cfg.hil_rate_hz
-        t0_wall = time.monotonic()
         t0_sim_us = self.t_us
         end_us = None if duration_s is None else int(duration_s * 1e6)
         if not self._await_peer(should_stop, give_up_after_s):

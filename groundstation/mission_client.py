@@ -53,8 +53,10 @@ def waypoint_items(points_lat_lon_alt, acceptance_m: float = 0.3, hold_s: float 
 
 
 class MissionClient:
-    def __init__(self, endpoint: MavEndpoint, target_sysid: int, *, timeout_s: float = 1.0, tries: int = 5):
+    def __init__(self, endpoint: MavEndpoint, target_sysid: int, *, timeout_s: float = 1.0, tries: int = 5,
+                 on_message=None):
         self.ep, self.target = endpoint, target_sysid
+        self.on_message = on_message   # every message from the vehicle, for a GCS that reads more than missions
         self.timeout_s, self.tries = timeout_s, tries
         self.view = VehicleView()
         self.reached: list[int] = []
@@ -89,6 +91,8 @@ class MissionClient:
         for msg in self.ep.receive():
             if msg.get_srcSystem() == self.target:
                 self._on_message(msg)
+                if self.on_message is not None:
+                    self.on_message(msg)
         late = self.view.t_s - self._sent_s >= self.timeout_s
         if self.state == "uploading" and late:
             if self._count_tries >= self.tries:

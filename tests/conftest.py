@@ -2,6 +2,7 @@
 import socket
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -40,6 +41,48 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@contextmanager
+def running_sim(scenario, gcs_url: str | None, *, speed: float, out_dir: Path | None = None):
+    """A tools.sim.Simulation running until stopped in a thread (state_root none), for a GCS or
+    MAVSDK in the test's thread; on leaving: stopped, finished (its run folder closed), and any
+    exception it raised re-raised."""
+    import threading
+    from tools.sim import Simulation
+    sim = Simulation(scenario, gcs_url=gcs_url, out_dir=out_dir, speed=speed, state_root=None)
+    stop = threading.Event()
+    failure = []
+
+    def run():
+        try:
+            sim.run(None, should_stop=stop.is_set)
+        except Exception as exc:
+            failure.append(exc)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    try:
+        yield sim
+    finally:
+        stop.set()
+        th.join(timeout=10)
+        sim.finish()
+    assert not failure, failure
+
+
+def pymavlink_peer(url: str, timeout_s: float = 20.0):
+    """A pymavlink connection (sysid 1, compid 1) to a TCP server that may not be listening yet:
+    tried again until `timeout_s`; None if it never was."""
+    import time
+    from pymavlink import mavutil
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return mavutil.mavlink_connection(url, source_system=1, source_component=1, retries=0)
+        except OSError:
+            time.sleep(0.1)
+    return None
 
 
 @pytest.fixture

@@ -7,12 +7,12 @@ import subprocess
 import threading
 import time
 from collections import Counter
-from contextlib import contextmanager
 
 import pytest
 from pymavlink import mavutil
 
-from conftest import ROOT, SFLY, free_port
+from conftest import ROOT, SFLY, free_port, running_sim
+from common.config import Scenario
 from tools.faultproxy import FaultError, FaultProxy, LinkFaults
 
 
@@ -124,32 +124,6 @@ def test_bad_proxy_input_is_one_line(args, message):
 
 
 # --------------------------------------------------------------------------- the vehicle behind it
-@contextmanager
-def _sim(gcs_url, out, speed=2.0):
-    from common.config import Scenario
-    from tools.sim import Simulation
-    sc = dataclasses.replace(Scenario(), plan=())
-    sim = Simulation(sc, gcs_url=gcs_url, out_dir=out, speed=speed, state_root=None)
-    stop = threading.Event()
-    failure = []
-
-    def run():
-        try:
-            sim.run(None, should_stop=stop.is_set)
-        except Exception as exc:
-            failure.append(exc)
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
-    try:
-        yield sim
-    finally:
-        stop.set()
-        th.join(timeout=10)
-        sim.finish()
-    assert not failure, failure
-
-
 def _received(tlog):
     """What the vehicle received on its GCS link: COMMAND_LONG per command, PARAM_SET per name,
     MISSION_ITEM_INT per seq, MISSION_COUNT."""
@@ -184,7 +158,8 @@ def test_a_gcs_at_30_percent_loss_gets_its_parameters_mission_and_commands_throu
     from common import geodesy
     gcs_port, veh_port = free_port(), free_port()
     with FaultProxy(f"udpin:127.0.0.1:{veh_port}", f"udpout:127.0.0.1:{gcs_port}", LinkFaults(loss=0.3),
-                    seed=3) as proxy, _sim(f"udpout:127.0.0.1:{veh_port}", tmp_path) as sim:
+                    seed=3) as proxy, running_sim(dataclasses.replace(Scenario(), plan=()), f"udpout:127.0.0.1:{veh_port}",
+                                                  speed=2.0, out_dir=tmp_path) as sim:
         m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         m.add_any_connection(f"udpin://127.0.0.1:{gcs_port}")
         try:
@@ -298,7 +273,7 @@ def test_the_companion_link_cut_in_offboard_flight_trips_the_offboard_loss_fails
     the figure-eight in offboard, the vehicle paced to real time: after COM_OF_LOSS_T (1 s) the
     FCU takes COM_OBL_ACT (1 hold, 0 land), as PX4 does, and stays there when the link returns."""
     from autopilot.telemetry import ONBOARD_RATES_HZ
-    from common.config import PlanStep, Scenario
+    from common.config import PlanStep
     from common.links import open_link
     from common.mavlink_io import MavEndpoint
     from companion.offboard_control import OffboardConfig, OffboardControlNode

@@ -1,7 +1,6 @@
 """MAVSDK (the real library, its C core in-process) flies the simulated vehicle unchanged."""
 import dataclasses
 import math
-import threading
 import time
 from contextlib import contextmanager
 
@@ -14,30 +13,12 @@ from mavsdk.plugins.offboard import Offboard, PositionNedYaw, VelocityNedYaw  # 
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
 from common.config import Scenario  # noqa: E402
-from tools.sim import Simulation  # noqa: E402
+from conftest import running_sim  # noqa: E402
 
 
-@contextmanager
 def flying_sim(port: int, vehicles: int = 1, speed: float = 3.0):
     sc = dataclasses.replace(Scenario(), plan=(), vehicles=vehicles)
-    sim = Simulation(sc, gcs_url=f"udpout:127.0.0.1:{port}", speed=speed)
-    stop = threading.Event()
-    failure = []
-
-    def run():
-        try:
-            sim.run(None, should_stop=stop.is_set)
-        except Exception as exc:
-            failure.append(exc)
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
-    try:
-        yield sim
-    finally:
-        stop.set()
-        th.join(timeout=10)
-    assert not failure, failure
+    return running_sim(sc, f"udpout:127.0.0.1:{port}", speed=speed)
 
 
 @contextmanager

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from conftest import ROOT, SFLY
+from conftest import ROOT, SFLY, pymavlink_peer
 from tools.recorder import read_tum
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -134,13 +134,7 @@ def test_silent_autopilot_is_reported_within_a_second(tcp_port):
     bridge = Proc(["bridge", "--autopilot", f"tcpin:127.0.0.1:{tcp_port}", "--hil-rate", "250"])
     ap = None
     try:
-        deadline = time.monotonic() + 20
-        while ap is None and time.monotonic() < deadline:
-            try:
-                ap = mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp_port}", source_system=1, source_component=1,
-                                                retries=0)
-            except OSError:
-                time.sleep(0.1)
+        ap = pymavlink_peer(f"tcp:127.0.0.1:{tcp_port}")
         assert ap is not None
         answered, last_t = 0, 0
         while answered < 300:

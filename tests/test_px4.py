@@ -9,13 +9,12 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
 
-from conftest import ROOT, SFLY
+from conftest import ROOT, SFLY, pymavlink_peer
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
@@ -94,13 +93,7 @@ def _bridge_with_peer(tcp_port, autopilot: int, extra=(), exchanges=200):
                               env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ap = None
     try:
-        deadline = time.monotonic() + 20
-        while ap is None and time.monotonic() < deadline:
-            try:
-                ap = mavutil.mavlink_connection(f"tcp:127.0.0.1:{tcp_port}", source_system=1, source_component=1,
-                                                retries=0)
-            except OSError:
-                time.sleep(0.1)
+        ap = pymavlink_peer(f"tcp:127.0.0.1:{tcp_port}")
         assert ap is not None
         ap.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_HEXAROTOR, autopilot, 0, 0, 0)
         stamps, odometry = [], []

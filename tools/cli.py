@@ -172,10 +172,12 @@ def cmd_bridge(args) -> int:
           f"HIL link {json.dumps(stats)}")
     if args.realtime:
         n = max(1, bridge.exchanges)
+        rig = bridge.cameras
+        late, sent, worst, dropped = ((rig.late, sum(rig.frames.values()), rig.worst_late_s, rig.dropped)
+                                      if rig is not None else (0, 0, 0.0, 0))
         print(f"bridge: real time: {bridge.late_exchanges} of {bridge.exchanges} exchanges late "
               f"({100.0 * bridge.late_exchanges / n:.2f} %, worst {bridge.worst_late_s * 1e3:.1f} ms), "
-              f"{bridge.late_frames} of {bridge.frames_sent_rt} frames late (worst "
-              f"{bridge.worst_frame_late_s * 1e3:.1f} ms after its exposure), {bridge.frames_dropped_rt} not rendered")
+              f"{late} of {sent} frames late (worst {worst * 1e3:.1f} ms after its exposure), {dropped} not rendered")
     if frames is not None:
         print(f"bridge: frames {json.dumps(bridge.cameras.frames)} rendered, {frames.sent} sent, "
               f"{frames.dropped} dropped on {args.frames}")

@@ -85,11 +85,8 @@ class _TimedSource:
     the FCU's messages give it (see the module docstring); frames wait for the vision node in a
     queue of `max_waiting`, the oldest dropped and counted when the VO falls behind."""
 
-    def __init__(self, receiver, names, specs, clock, max_waiting: int = 4):
-        from companion.camera import CameraFrame
-        from common.framelink import MONO8
-        self._frame, self._mono8 = CameraFrame, MONO8
-        self.receiver, self.names = receiver, names
+    def __init__(self, source, specs, clock, max_waiting: int = 4):
+        self.source = source                             # companion.camera.SimulatorSource on the link
         self.clock = clock
         self.period_s = {s.name: 1.0 / s.rate_hz for s in specs}
         self.half_exposure_s = {s.name: 0.5 * s.exposure.exposure_s for s in specs}
@@ -104,27 +101,24 @@ class _TimedSource:
         self._thread.start()
 
     def _run(self) -> None:
-        link = self.receiver.link
+        link = self.source.receiver.link
         while not self._stop.is_set():
             if not link.wait_readable(0.05):
                 continue
-            got = self.receiver.receive()
+            got = list(self.source.frames())
             if not got:
                 continue
             now_sim = self.clock.sim_now_s()
             for f in got:
-                if f.encoding != self._mono8:
-                    continue
-                name = self.names[f.camera_id] if f.camera_id < len(self.names) else f"cam{f.camera_id}"
                 self.received += 1
                 if now_sim is not None:
-                    age = now_sim - (f.t_ns * 1e-9 + self.half_exposure_s.get(name, 0.0))
+                    age = now_sim - (f.t_ns * 1e-9 + self.half_exposure_s.get(f.camera, 0.0))
                     self.age_s.append(age)
-                    self.late += age > self.period_s.get(name, math.inf)
+                    self.late += age > self.period_s.get(f.camera, math.inf)
                 if len(self._waiting) >= self._max:
                     self._waiting.popleft()
                     self.skipped += 1
-                self._waiting.append(self._frame(f.t_ns, name, f.data))
+                self._waiting.append(f)
 
     def frames(self):
         out = []
@@ -138,7 +132,7 @@ class _TimedSource:
 
 
 class _SimClock:
-    """Simulation time now, from the FCU's HIGHRES_IMU stamps and the wall clock."""
+    """Simulation time now, from the newest FCU message stamp as it is read and the wall clock."""
 
     def __init__(self):
         self.offset_s: float | None = None           # min over samples of (wall - stamp)
@@ -167,6 +161,7 @@ def run(args, should_stop=lambda: False) -> dict:
     from common.links import SharedLink, open_link
     from common.mavlink_io import MavEndpoint
     from common.tlog import TlogWriter
+    from companion.camera import SimulatorSource
     from companion.offboard_control import OffboardConfig, OffboardControlNode
     from companion.vision_nav import VisionNavConfig, VisionNavNode
     from tools.cli import _load_scenario
@@ -201,7 +196,8 @@ def run(args, should_stop=lambda: False) -> dict:
                                 tlog=tlog, tlog_received=False)
         control_ep = MavEndpoint(shared.view("control"), sysid=sysid, compid=191, tlog=tlog)
         clock = _SimClock()
-        source = _TimedSource(FrameReceiver(frame_link), tuple(c.name for c in specs), specs, clock)
+        source = _TimedSource(SimulatorSource(receiver=FrameReceiver(frame_link),
+                                              camera_names=tuple(c.name for c in specs)), specs, clock)
         nav = VisionNavNode(vision_ep, sysid, source, cams["cam0"], gear_height_m=af.gear_height_m,
                             cfg=VisionNavConfig())
         node = OffboardControlNode(control_ep, sysid, controller, plan, thrust_max_total_n=af.thrust_max_total_n,

@@ -348,18 +348,14 @@ def _cut(text: str) -> tuple[float, float]:
 def from_scenario(sc) -> list[FaultProxy]:
     """A proxy for every [[link_faults]] of a scenario (common.config.LinkFaultStep), each seeded
     with the scenario's seed plus its own."""
+    import dataclasses
     out = []
     try:
         for i, f in enumerate(sc.link_faults):
-            cuts = tuple((float(c[0]), float(c[1])) for c in f.cuts)
-            faults = LinkFaults(float(f.loss), float(f.duplicate), float(f.reorder), float(f.corrupt),
-                                float(f.delay_ms), float(f.jitter_ms), cuts)
+            kw = {k.name: float(getattr(f, k.name)) for k in dataclasses.fields(LinkFaults) if k.name != "cuts"}
+            faults = LinkFaults(**kw, cuts=tuple((float(c[0]), float(c[1])) for c in f.cuts))
             out.append(FaultProxy(f.listen, f.to, faults, seed=sc.seed + int(f.seed)))
-    except (TypeError, ValueError, IndexError) as exc:
-        for p in out:
-            p.stop()
-        raise FaultError(f"[[link_faults]] #{i + 1}: {exc}") from None
-    except FaultError as exc:
+    except (TypeError, ValueError, IndexError, FaultError) as exc:
         for p in out:
             p.stop()
         raise FaultError(f"[[link_faults]] #{i + 1}: {exc}") from None

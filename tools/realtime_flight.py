@@ -135,7 +135,7 @@ def results(out: Path) -> dict:
     """The figures of a realtime flight's folder: the bridge's counts, the companion's, and the
     navigation and tracking against the bridge's ground truth."""
     from tools.recorder import read_tum
-    from tools.vision_flight import _evo_ate
+    from tools.vision_flight import _evo_ate, _interp_truth
     out = Path(out)
     log = (out / "bridge.log").read_text()
     m = _BRIDGE_RT.search(log)
@@ -164,14 +164,14 @@ def results(out: Path) -> dict:
     if len(est) >= 2 and len(truth) >= 2:
         end = c["reference_end_s"] or est[-1, 0]
         e = est[est[:, 0] <= end]
-        p = np.column_stack([np.interp(e[:, 0], truth[:, 0], truth[:, 1 + i]) for i in range(3)])
+        p = _interp_truth(truth, e[:, 0])
         r["final_drift_m"] = float(np.linalg.norm(e[-1, 1:4] - p[-1]))
         r["ate_rmse_m"] = _evo_ate(truth, e)
         sel = (truth[:, 0] >= e[0, 0]) & (truth[:, 0] <= e[-1, 0])
         r["path_length_m"] = float(np.sum(np.linalg.norm(np.diff(truth[sel, 1:4], axis=0), axis=1)))
     ref = read_tum(out / "companion" / "reference.tum")
     if len(ref) and len(truth) >= 2:
-        p = np.column_stack([np.interp(ref[:, 0], truth[:, 0], truth[:, 1 + i]) for i in range(3)])
+        p = _interp_truth(truth, ref[:, 0])
         r["tracking_rms_m"] = float(np.sqrt(np.mean(np.sum((p - ref[:, 1:4]) ** 2, axis=1))))
     r["simulated_s"] = float(truth[-1, 0]) if len(truth) else 0.0
     return r

@@ -39,7 +39,7 @@ class Gcs:
         v.fcu.add_link(MavEndpoint(b, sysid=v.sysid, compid=1))            # a GCS link: the SR_* streams
         self.ep = MavEndpoint(a, sysid=255, compid=190)
         self.v, self.k = v, k
-        self.missions = MissionClient(self.ep, v.sysid)
+        self.missions = MissionClient(self.ep, v.sysid, on_message=self._on_message)
         self.uploaded = self.failed = self.params_acked = self.offboard_entries = 0
         self.t_s = 0.0
         self._minute = -1
@@ -53,17 +53,16 @@ class Gcs:
         p = list(p) + [0.0] * (7 - len(p))
         self.ep.send(self.ep.mav.command_long_encode(self.v.sysid, 1, cmd, 0, *p))
 
+    def _on_message(self, msg) -> None:
+        if msg.get_type() == "PARAM_VALUE":
+            self.params_acked += 1
+
     def spin(self, t_s: float) -> None:
         from autopilot.modes import FlightMode
         from common import geodesy
         from groundstation.mission_client import waypoint_items
         self.t_s = t_s
-        for msg in self.ep.receive():       # (the mission client sees them all; its spin() then only times out)
-            if msg.get_type() == "PARAM_VALUE":
-                self.params_acked += 1
-            if msg.get_srcSystem() == self.v.sysid:
-                self.missions._on_message(msg)
-        self.missions.spin()
+        self.missions.spin()                # reads the link; hands this GCS every message (_on_message)
         if self._start_pending and self.missions.state == "uploaded":
             self._start_pending = False
             self.missions.start()

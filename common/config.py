@@ -222,4 +222,6 @@ def load_scenario(path: str | Path | None) -> Scenario:
 
 
 def write_effective(scenario: Scenario, extra: dict, path: Path) -> None:
-    path.write_text(json.dumps({"scenario": scenario.to_dict(), **extra}, indent=2, default=str) + "\n")
+    from common.files import atomic_write
+    atomic_write(path, json.dumps({"scenario": scenario.to_dict(), **extra}, indent=2, default=str) + "\n",
+                 fsync=False)

@@ -156,6 +156,14 @@ def _parse_serial(url: str, rest: str, *, colon_baud: bool) -> LinkSpec:
     return LinkSpec(kind="serial", device=device, baud=baud)
 
 
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port the OS has just handed out on 127.0.0.1 (bound to 0, then released): for a child
+    process to listen on, so that two runs on one machine do not collide."""
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def open_link(url: str) -> Link:
     """Open the link a URL names. A bad URL, an unknown host, a busy or
     unbindable address and a missing or unopenable serial device raise

@@ -5,6 +5,10 @@ count of microseconds since the Unix epoch followed by one raw MAVLink packet
 (v1 or v2, exactly as it crossed the wire). pymavlink reads it with
 ``mavutil.mavlink_connection("file.tlog")`` and mavlogdump.py / MAVExplorer /
 QGroundControl replay it.
+
+Records are buffered and go to the file at least once a second of the log's own clock (the
+stamps), so a process killed at any moment loses at most the last second; pymavlink reads a
+tlog cut inside its last record up to the record before.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ log = logging.getLogger(__name__)
 
 _TIMESTAMP = struct.Struct(">Q")
 BUFFER_BYTES = 256 * 1024
+FLUSH_US = 1_000_000           # the buffer goes to the file once this much of the log's time has passed
 
 
 class TlogWriter:
@@ -32,6 +37,7 @@ class TlogWriter:
             raise SflyError(f"cannot open tlog {self.path}: {exc.strerror or exc}") from None
         self._lock = threading.Lock()
         self.records = 0
+        self._flushed_us: int | None = None
         log.info("logging MAVLink to %s", self.path)
 
     def write(self, t_us: int, packet: bytes) -> None:
@@ -44,6 +50,11 @@ class TlogWriter:
                 raise SflyError(f"tlog {self.path} is closed")
             self._file.write(record)
             self.records += 1
+            if self._flushed_us is None:
+                self._flushed_us = t_us
+            elif t_us - self._flushed_us >= FLUSH_US:
+                self._file.flush()
+                self._flushed_us = t_us
 
     def flush(self) -> None:
         with self._lock:

@@ -72,18 +72,23 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
+import os
 import re
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Self
+from typing import Self
 
 import numpy as np
 import yaml
 
 from common.errors import SflyError
+from common.files import LineFile, atomic_write, cut_at_page
+
+log = logging.getLogger(__name__)
 
 CAM_HEADER = "#timestamp [ns],filename"
 IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -347,10 +352,16 @@ class _Stream:
 
     def __init__(self, path: Path, header: str):
         self.path = path
-        self.f: IO[str] = open(path, "w", newline="\n", encoding="ascii")  # noqa: SIM115 (kept open)
-        self.f.write(header + "\n")
+        # whole lines (no padding comments: the published layout has none; see common.files)
+        self.out = LineFile(path, header=header + "\n", pad_pages=False)
+        self.out.create()
         self.last_ns: int | None = None
         self.count = 0
+
+    def write(self, text: str) -> None:
+        """Rows (text of whole lines) to the file now."""
+        self.out.add(text)
+        self.out.flush()
 
     def check_time(self, t_ns: int, what: str) -> None:
         if self.last_ns is not None and t_ns <= self.last_ns:
@@ -359,16 +370,17 @@ class _Stream:
         self.last_ns = t_ns
 
     def close(self) -> None:
-        if not self.f.closed:
-            self.f.close()
+        self.out.close()
 
 
 class EurocWriter:
     """Writes a EuRoC ASL folder as data arrives (see the module docstring for the layout).
 
-    Frames, IMU and ground-truth rows go to disk as they are handed over (each call flushes
-    its data.csv); close() writes the sensor.yaml and body.yaml files. groundtruth.tum is
-    written alongside the ground-truth data.csv, row for row, and is complete on close().
+    Frames, IMU and ground-truth rows go to disk as they are handed over (each call writes its
+    data.csv rows, whole lines: common.files.LineFile); each PNG is written whole before its
+    row; every sensor.yaml and body.yaml is written as soon as it is known (and again on
+    close()). A process killed at any moment leaves a folder our reader and evo read to its
+    last row. groundtruth.tum is written alongside the ground-truth data.csv, row for row.
     Usable as a context manager. Refuses a folder that already holds a mav0/.
     """
 
@@ -384,11 +396,12 @@ class EurocWriter:
         self._gt_comment = groundtruth_comment
         _yaml_str(body_comment)
         _yaml_str(groundtruth_comment)
+        _write_text(self.mav0 / "body.yaml", _body_yaml(body_comment))   # each sensor.yaml too, when known:
         self._cameras: dict[str, CameraInfo] = {}
         self._cam_streams: dict[str, _Stream] = {}
         self._imu: _Stream | None = None
         self._gt: _Stream | None = None
-        self._tum: IO[str] | None = None
+        self._tum: LineFile | None = None
         self._closed = False
         self._frames = _FrameWriter(frame_queue) if frame_queue > 0 else None
         self.encode_s = 0.0                   # time spent encoding PNGs (on the writer's thread if any)
@@ -411,6 +424,7 @@ class EurocWriter:
         (d / "data").mkdir(parents=True)
         self._cameras[info.name] = info
         self._cam_streams[info.name] = _Stream(d / "data.csv", CAM_HEADER)
+        _write_text(d / "sensor.yaml", _camera_yaml(info))      # now: a killed recording still reads
 
     def set_imu_info(self, info: ImuInfo) -> None:
         self._check_open()
@@ -418,6 +432,8 @@ class EurocWriter:
             raise EurocError(f"set_imu_info takes an ImuInfo, got {type(info).__name__}")
         _yaml_str(info.comment)
         self._imu_info = info
+        if (self.mav0 / IMU_DIR).is_dir():
+            _write_text(self.mav0 / IMU_DIR / "sensor.yaml", _imu_yaml(info))
 
     # ---- data
 
@@ -458,9 +474,8 @@ class EurocWriter:
         data = encode_png(img)
         self.encode_s += time.perf_counter() - w0
         self.encode_cpu_s += time.thread_time() - c0
-        path.write_bytes(data)
-        stream.f.write(f"{t},{name}\n")
-        stream.f.flush()
+        atomic_write(path, data, fsync=False)      # the PNG whole, then its row: a killed run lists only whole frames
+        stream.write(f"{t},{name}\n")
         stream.count += 1
 
     def write_imu(self, samples: ImuSample | Iterable[ImuSample]) -> None:
@@ -470,6 +485,8 @@ class EurocWriter:
         if self._imu is None:
             (self.mav0 / IMU_DIR).mkdir()
             self._imu = _Stream(self.mav0 / IMU_DIR / "data.csv", IMU_HEADER)
+            if self._imu_info is not None:
+                _write_text(self.mav0 / IMU_DIR / "sensor.yaml", _imu_yaml(self._imu_info))
         out = io.StringIO()
         last, count = self._imu.last_ns, self._imu.count
         try:
@@ -483,8 +500,7 @@ class EurocWriter:
         except BaseException:
             self._imu.last_ns, self._imu.count = last, count    # nothing of this batch was written
             raise
-        self._imu.f.write(out.getvalue())
-        self._imu.f.flush()
+        self._imu.write(out.getvalue())
 
     def write_groundtruth(self, samples: GroundTruthSample | Iterable[GroundTruthSample]) -> None:
         self._check_open()
@@ -493,8 +509,8 @@ class EurocWriter:
         if self._gt is None:
             (self.mav0 / GT_DIR).mkdir()
             self._gt = _Stream(self.mav0 / GT_DIR / "data.csv", GT_HEADER)
-            self._tum = open(self.root / TUM_NAME, "w", newline="\n", encoding="ascii")  # noqa: SIM115
-            self._tum.write(TUM_HEADER + "\n")
+            self._tum = LineFile(self.root / TUM_NAME, header=TUM_HEADER + "\n")
+            _write_text(self.mav0 / GT_DIR / "sensor.yaml", _gt_yaml(self._gt_comment))
         rows, tum = io.StringIO(), io.StringIO()
         last, count = self._gt.last_ns, self._gt.count
         try:
@@ -511,9 +527,8 @@ class EurocWriter:
         except BaseException:
             self._gt.last_ns, self._gt.count = last, count      # nothing of this batch was written
             raise
-        self._gt.f.write(rows.getvalue())
-        self._gt.f.flush()
-        self._tum.write(tum.getvalue())
+        self._gt.write(rows.getvalue())
+        self._tum.add(tum.getvalue())
         self._tum.flush()
 
     # ---- end
@@ -592,8 +607,8 @@ class _FrameWriter:
 
 
 def _write_text(path: Path, text: str) -> None:
-    with open(path, "w", newline="\n", encoding="utf-8") as f:
-        f.write(text)
+    """A whole file or none (a killed writer leaves the previous one or nothing)."""
+    atomic_write(path, text, fsync=False)
 
 
 def _camera_yaml(c: CameraInfo) -> str:
@@ -723,9 +738,13 @@ def _lines(path: Path) -> Iterator[tuple[int, str]]:
     lineno = 0
     with f:
         try:
+            size = os.fstat(f.fileno()).st_size
             for lineno, line in enumerate(f, 1):
                 s = line.strip()
                 if s and not s.startswith("#"):
+                    if cut_at_page(size, line):             # (only the last line can lack its newline)
+                        log.warning("%s:%d: the last line is cut (its writer was killed): skipped", path, lineno)
+                        return
                     yield lineno, s
         except UnicodeDecodeError:
             raise EurocError(f"{path}:{lineno + 1}: not UTF-8 text") from None

@@ -38,9 +38,8 @@ def wait_until(cond, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     """A port the OS has just handed out on 127.0.0.1 (bound to 0, then released)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from common.links import free_port as free
+    return free(kind)
 
 
 @contextmanager

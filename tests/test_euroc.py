@@ -247,7 +247,8 @@ def test_writer_streams_frames_and_rows_as_they_come(tmp_path):
     assert (mav0 / "cam0" / "data.csv").read_text().splitlines()[-1] == f"{t},{t}.png"
     assert len((mav0 / "imu0" / "data.csv").read_text().splitlines()) == 1 + 5
     assert len((tmp_path / "run" / "groundtruth.tum").read_text().splitlines()) == 1 + 1
-    assert not (mav0 / "cam0" / "sensor.yaml").exists()           # written by close()
+    # issue 21 section 5: every sensor.yaml as soon as it is known, so a killed recording reads
+    assert (mav0 / "cam0" / "sensor.yaml").is_file() and (mav0 / "imu0" / "sensor.yaml").is_file()
     w.close()
     w.close()                                                     # idempotent
     assert (mav0 / "cam0" / "sensor.yaml").is_file() and (mav0 / "body.yaml").is_file()

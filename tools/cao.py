@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SflyError
+from common.files import save_figure, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -219,9 +220,10 @@ def cmd_cao(args) -> int:
         line += (f"; flown in {f['sim_time_s']:.0f} s: {'all there' if f['all_arrived'] else 'NOT all there'}, "
                  f"worst {max(f['final_error_m']):.2f} m from its pose, separation >= {f['min_separation_m']:.2f} m, "
                  f"clearance >= {f['min_clearance_m']:.2f} m")
-        if not f["all_arrived"]:
-            print(line + f": {out}")
-            return 1
+    write_manifest(out, command="cao")
+    if args.fly and not f["all_arrived"]:
+        print(line + f": {out}")
+        return 1
     print(line + f": {out}")
     return 0
 
@@ -258,7 +260,7 @@ def plot_coverage(path: Path, hm, terrain, res, visible: np.ndarray, plan) -> Pa
     ax.set_title(f"surveillance coverage (CAO): {100 * res.visible_share:.1f} % seen; invisible in red")
     ax.set_aspect("equal")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     return path
 
 
@@ -365,7 +367,7 @@ def fly_team(poses: dict, out: Path | None = None, *, seed: int = 1, world: str 
             end_s = t_s + hold_s
         if end_s is not None and t_s >= end_s:
             break
-    summary = sim.finish({"cao_flight": {"order": poses["order"]}} if out is not None else None)
+    summary = sim.finish({"cao_flight": {"order": poses["order"]}} if out is not None else None, complete=False)
     T = [np.array(tr) for tr in tracks]
     times = np.array(times)
     final = [float(np.linalg.norm(T[k][-1] - goals[k])) for k in range(M)]

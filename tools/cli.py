@@ -150,7 +150,8 @@ def cmd_bridge(args) -> int:
     bridge.schedule_failures([(f.t_s, f.motor, FailureStep.TYPES[f.type]) for f in sc.failures])
     duration = args.duration if args.duration is not None else sc.duration_s   # None: until stopped
     stop = _Stop()
-    truth = []
+    from tools.recorder import TumWriter
+    truth = TumWriter(Path(args.out) / "groundtruth.tum") if args.out else None     # streamed, a second at a time
     t0 = time.monotonic()
     try:
         _run_bridge_recording(bridge, duration, args.speed, stop, truth, frames, realtime=args.realtime)
@@ -159,11 +160,12 @@ def cmd_bridge(args) -> int:
             tlog.close()
         if frames is not None:
             frames.link.close()
-        if args.out:
-            import numpy as np
-            from tools.recorder import write_tum
-            write_tum(Path(args.out) / "groundtruth.tum", np.array(truth).reshape(-1, 8))
+        if truth is not None:
+            truth.close()
         link.close()
+    if args.out:
+        from common.files import write_manifest
+        write_manifest(Path(args.out), command="bridge")
     wall = time.monotonic() - t0
     stats = ep.stats()
     peer = {None: "no autopilot", mavlink.MAV_AUTOPILOT_PX4: "PX4"}.get(bridge.peer_autopilot, "autopilot")
@@ -206,17 +208,20 @@ def _bridge_world_and_cameras(bridge, sc, af, frames_url, sysid):
     return sender
 
 
-def _run_bridge_recording(bridge, duration, speed, stop, truth: list, frames=None, realtime: bool = False) -> None:
-    """Run the bridge, keeping ground truth at 100 Hz (and the frame link moving)."""
+def _run_bridge_recording(bridge, duration, speed, stop, truth, frames=None, realtime: bool = False) -> None:
+    """Run the bridge, writing ground truth at 100 Hz to `truth` (a TumWriter, or None), and
+    keeping the frame link moving."""
     from common.clock import Every
-    due = Every(100)
+    due, flush_due = Every(100), Every(1)
 
     def record(b):
         if frames is not None:
             frames.flush()
-        if due.due(b.t_us):
+        if truth is not None and due.due(b.t_us):
             st = b.state
-            truth.append((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
+            truth.add((b.t_us * 1e-6, *st.p_ned_m, *st.q_wxyz))
+            if flush_due.due(b.t_us):
+                truth.flush()
 
     bridge.run(duration, speed=speed, should_stop=stop, on_advance=record, realtime=realtime)
 
@@ -271,6 +276,10 @@ def cmd_autopilot(args) -> int:
     finally:
         if tlog:
             tlog.close()
+    if args.out:
+        from common.files import write_manifest
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        write_manifest(Path(args.out), command="autopilot")
     print(f"autopilot: simulated {fcu.t_us * 1e-6:.1f} s, {fcu.hil_sensor_count} HIL_SENSOR handled, "
           f"HIL link {json.dumps(sim_ep.stats())}")
     return 0
@@ -458,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_fly)
 
     from tools import cao as cao_cli, companion as companion_cli, groundstation as groundstation_cli, \
-        localise as localise_cli, map as map_cli, mission as mission_cli, params_cli
+        localise as localise_cli, map as map_cli, mission as mission_cli, params_cli, runcheck
     companion_cli.register(sub)
     mission_cli.register(sub)
     map_cli.register(sub)
@@ -466,6 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     localise_cli.register(sub)
     groundstation_cli.register(sub)
     params_cli.register(sub)
+    runcheck.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 
     sub.add_parser("faultproxy", help="a faulty link between two nodes: loss, delay, duplication, reordering, "

@@ -20,6 +20,7 @@ import numpy as np
 
 from common.config import PlanStep, Scenario, SensorSwitches
 from common.errors import SflyError
+from common.files import write_manifest
 from common.links import memory_pair
 from common.mavlink_io import MavEndpoint
 from tools.vision_flight import check_path
@@ -250,7 +251,7 @@ def run_flight(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=Non
                                    "planned_length_m": planned_m, "planned_duration_s": p_planned.duration_s,
                                    "min_clearance_m": float(clearance["min_clearance_m"]),
                                    "footprint_margin_m": float(clearance["footprint_margin_m"])}
-        summary = sim.finish({"tracking": results} if out is not None else None)
+        summary = sim.finish({"tracking": results} if out is not None else None, complete=False)
         if tlog is not None:
             tlog.close()
         if out is not None:
@@ -262,6 +263,7 @@ def run_flight(out: Path | None, options: FlyOptions = FlyOptions(), *, plan=Non
                 log.error("could not plot the tracking: %s", exc)
             if nav_node is not None:
                 _write_vision(out, nav_node, truth, results)
+            write_manifest(out, command="fly")
     results["sim_time_s"] = summary["sim_time_s"]
     results["landed"] = not summary["vehicles"][0]["armed_at_end"]
     results["real_time_factor"] = summary["sim_time_s"] / wall_s if wall_s > 0 else math.inf

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import save_figure
+
 log = logging.getLogger(__name__)
 
 COLOURS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink")
@@ -118,7 +120,7 @@ def write_figures(res, out: Path) -> None:
         ax.set_aspect("equal")
         ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "fig17_posegraphs.png", dpi=110)
+    save_figure(fig, out / "fig17_posegraphs.png", dpi=110)
     plt.close(fig)
     # Fig. 18: the merged graph after the bundle adjustment, top and front views
     fig, (top, front) = plt.subplots(1, 2, figsize=(12, 5))
@@ -137,7 +139,7 @@ def write_figures(res, out: Path) -> None:
     top.legend(fontsize=8)
     front.set(title="front view", xlabel="east (m)", ylabel="up (m)")
     fig.tight_layout()
-    fig.savefig(out / "fig18_merged.png", dpi=110)
+    save_figure(fig, out / "fig18_merged.png", dpi=110)
     plt.close(fig)
     if res.heightmap is not None:
         from groundstation.mapping.heightmap import save_heightmap_png

@@ -47,6 +47,7 @@ import numpy as np
 
 from common.config import PlanStep, Scenario, SensorSwitches
 from common.errors import SflyError
+from common.files import atomic_write, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -432,13 +433,14 @@ def _last_line(path: Path) -> str:
 def finish(out: Path, o: MissionOptions, results: list, gsum: dict | None, failures: dict, wall_s: float) -> dict:
     """summary.json, report.html and mission.rrd of a mission folder."""
     summary = mission_figures(out, o, schedule(o), results, gsum, failures, wall_s)
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1) + "\n")
+    atomic_write(out / "summary.json", json.dumps(_jsonable(summary), indent=1) + "\n", fsync=False)
     from tools.mission_report import write_recording, write_report
     for what, write in (("report.html", write_report), ("mission.rrd", write_recording)):
         try:
             write(out, summary)
         except Exception as exc:        # noqa: BLE001 (the run folder is written; say what is missing)
             log.error("could not write %s: %s", what, exc)
+    write_manifest(out, command="mission")
     return summary
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import save_figure
+
 log = logging.getLogger(__name__)
 
 COLOURS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink")
@@ -102,7 +104,7 @@ def plot_errors(path: Path, tracks: dict, summary: dict) -> Path:
     axes[1].set_title("Global pose error: the map frame aligned once to the world, the same for every vehicle")
     axes[1].set_xlabel("simulation time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -135,7 +137,7 @@ def plot_team(path: Path, tracks: dict, summary: dict, poses: dict | None) -> Pa
         ax.legend(fontsize=7, loc="best")
     ax.set_title("The team in the world frame (red stars: CAO's surveillance poses)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 

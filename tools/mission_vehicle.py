@@ -158,7 +158,7 @@ class SimPart:
                 link.close()
 
     def finish(self, extra: dict | None = None) -> dict:
-        summary = self.sim.finish(extra)
+        summary = self.sim.finish(extra, complete=False)        # the mission's manifest: tools.mission.finish
         if self.split:
             summary["companion_links"] = {name: g.stats() for name, g in
                                           zip(("vision", "control"), self.v.fcu.gates.values())}
@@ -482,7 +482,7 @@ class BridgePart:
         while not fcu_json.is_file() and time.monotonic() < t_end:
             time.sleep(0.05)
         f = json.loads(fcu_json.read_text()) if fcu_json.is_file() else None
-        summary = self.sim.finish({"fcu": f} if f is not None else None)
+        summary = self.sim.finish({"fcu": f} if f is not None else None, complete=False)
         if f is not None:
             s = summary["vehicles"][0]
             s["commands"] = f["commands"]

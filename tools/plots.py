@@ -15,6 +15,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from common.files import save_figure
 from tools.recorder import VehicleRecord
 
 FIGSIZE_IN = (10.0, 8.0)
@@ -189,7 +190,7 @@ def plot_flight(record: VehicleRecord, path: Path, *, events: Sequence[tuple[flo
     fig.suptitle(title or f"vehicle {record.sysid}", fontsize=11)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", dpi=DPI)
+    save_figure(fig, path, dpi=DPI)
     fig.clear()
     return path
 
@@ -250,7 +251,7 @@ def plot_tracking(path: Path, node, truth: np.ndarray, results: Mapping | None =
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    save_figure(fig, path)
     return path
 
 
@@ -296,7 +297,7 @@ def plot_vision_navigation(folder: Path, node, truth: np.ndarray, results: Mappi
         title += f"\nRMS ATE {nav['ate_rmse_m']:.3f} m, final drift {nav['final_drift_m']:.3f} m"
     fig.suptitle(title, fontsize=10)
     p = folder / "estimate_axes.png"
-    fig.savefig(p)
+    save_figure(fig, p)
     out.append(p)
     # Fig. 14
     fig = Figure(figsize=(10.0, 4.5), dpi=DPI)
@@ -347,5 +348,5 @@ def _save(fig, ax, xlabel: str, ylabel: str, title: str, path: Path) -> Path:
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
     ax.set_title(title, fontsize=10)
-    fig.savefig(path)
+    save_figure(fig, path)
     return path

@@ -18,7 +18,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,15 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SflyError
+from common.links import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SERIAL_BAUD = 921_600
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_for(path: Path, text: str, proc, timeout_s: float, what: str) -> None:

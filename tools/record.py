@@ -52,6 +52,7 @@ from airframes.spec import Airframe, CameraSpec
 from common.clock import Every
 from common.config import PlanStep, Scenario
 from common.errors import SflyError
+from common.files import atomic_write, write_manifest
 from common.links import memory_pair
 from common.mavlink_io import MavEndpoint
 from companion.euroc import CameraInfo, EurocWriter, GroundTruthSample, ImuInfo, ImuSample
@@ -332,6 +333,7 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
             vo_summary = prof.timed("vo", onboard.close)()
         prof.timed("close", writer.close)()
         rrd.close()
+    write_manifest(out, command="record")           # last: the data set is complete
     wall = time.monotonic() - t0
     length = float(np.sum(np.linalg.norm(np.diff(path.waypoints[:, :3], axis=0), axis=1)))
     # the simulation step holds the cameras (render, sensor, and the sinks: the writer's hand-over,
@@ -525,7 +527,8 @@ def record_team(out: Path, *, seed: int = 1, vehicles: int = 3, workers: int | N
                           "speed_mps": paths[k].speed_mps, "path_duration_s": paths[k].duration_s(),
                           "waypoints_world": world_paths[k].round(6).tolist(),
                           "summary": _deterministic(summaries[k])} for k in range(vehicles)]}
-    (out / "record.json").write_text(json.dumps(team, indent=1) + "\n")
+    atomic_write(out / "record.json", json.dumps(team, indent=1) + "\n", fsync=False)
+    write_manifest(out, command="record")
     return {"vehicles": summaries, "crossings": crossings, "wall_time_s": time.monotonic() - t0,
             "workers": n_workers, "render_threads": threads}
 

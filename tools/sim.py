@@ -26,11 +26,12 @@ from bridge.world import World
 from common import geodesy
 from common.config import FailureStep, Origin, Scenario, write_effective
 from common.errors import SflyError
+from common.files import write_manifest
 from common.links import memory_pair, open_link
 from common.mavlink_io import MavEndpoint
 from common.tlog import TlogWriter
 from groundstation.pilot import ScriptedPilot
-from tools.recorder import RunRecording, VehicleRecord, write_tum
+from tools.recorder import RunRecording, VehicleRecord
 
 log = logging.getLogger(__name__)
 
@@ -185,7 +186,8 @@ class Simulation:
         if self.renderer is not None:
             rig, queue = self._cameras(sysid, offset)
             bridge.cameras = rig
-        record = VehicleRecord(sysid, len(self.airframe.rotors))
+        record = VehicleRecord(sysid, len(self.airframe.rotors), recording=self.recording, offset_ned_m=offset,
+                               folder=self.vehicle_folder(sysid) if self.out_dir is not None else None)
         fcu = pilot = None
         if fcu_end is not None:
             fcu, pilot = build_fcu(sc, self.airframe, i, MavEndpoint(fcu_end, sysid=sysid, compid=1),
@@ -273,28 +275,33 @@ class Simulation:
         return f"tcp:{self.remote_autopilot}:{v.bridge.ep.link.local_address[1]}"
 
     # ------------------------------------------------------------------ results
-    def finish(self, extra: dict | None = None) -> dict:
+    def finish(self, extra: dict | None = None, *, complete: bool = True, command: str = "sim") -> dict:
         """Close the run: tlogs, groundtruth.tum, flight.png, run.rrd, config.json (with `extra`,
-        e.g. a companion's results, beside the summary)."""
+        e.g. a companion's results, beside the summary) and, last, manifest.json (`complete`;
+        a caller that writes more to the folder passes False and writes the manifest itself)."""
         summary = self.summary()
         for v in self.vehicles:
             for w in v.tlogs:
                 w.close()
+        for v in self.vehicles:
+            try:
+                v.record.close()
+            except Exception as exc:      # a recording failure must not lose the rest of the run folder
+                log.error("vehicle %d: could not close its records: %s", v.sysid, exc)
         if self.out_dir is not None:
-            for v in self.vehicles:
-                write_tum(self.vehicle_folder(v.sysid) / "groundtruth.tum", v.record.truth_array())
             for v in self.vehicles:
                 self._plot(v)
             try:
-                self.recording.add_vehicles([v.record for v in self.vehicles], [v.offset_ned_m for v in self.vehicles])
                 self.recording.close()
-            except Exception as exc:      # a recording failure must not lose the rest of the run folder
+            except Exception as exc:
                 log.error("could not write the Rerun recording: %s", exc)
             write_effective(self.scenario, {
                 "airframe": dataclasses.asdict(self.airframe) | {"folder": str(self.airframe.folder)},
                 "gcs_url": self.gcs_url, "speed": self.speed, "summary": summary,
                 "parameters": {f"vehicle{v.sysid}": v.fcu.params.as_dict() for v in self.vehicles if v.fcu is not None},
             } | (extra or {}), self.out_dir / "config.json")
+            if complete:
+                write_manifest(self.out_dir, command=command)
         return summary
 
     def _plot(self, v: Vehicle) -> None:
@@ -319,11 +326,10 @@ class Simulation:
                "real_time_factor": (self.t_us * 1e-6 / self.wall_s) if self.wall_s > 0 else math.inf,
                "vehicles": []}
         for v in self.vehicles:
-            truth = v.record.truth_array()
-            alt = -truth[:, 3] if len(truth) else np.zeros(1)
-            s = {"sysid": v.sysid, "max_altitude_m": float(alt.max()),
-                 "final_altitude_m": float(alt[-1]), "armed_at_end": v.bridge.armed,
-                 "hover": hover_stats(truth, v.record.setpoints),
+            r = v.record
+            s = {"sysid": v.sysid, "max_altitude_m": r.max_altitude_m if r.samples else 0.0,
+                 "final_altitude_m": r.final_altitude_m if r.samples else 0.0, "armed_at_end": v.bridge.armed,
+                 "hover": r.hover.result(),
                  "commands": [(round(t, 2), c, r) for t, c, r in v.pilot.results] if v.pilot is not None else [],
                  "failures_injected": v.bridge.failure_events,
                  "rotor_failure_detected": None if v.fcu is None or v.fcu.detected_rotor is None else {

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from common.files import save_figure
 from groundstation.mapping import MappingError
 from groundstation.mapping.occupancy import OccupancyGrid
 
@@ -318,7 +319,7 @@ def save_heightmap_png(hm: HeightMap, path: str | Path, title: str | None = None
     out = Path(path)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, dpi=110, bbox_inches="tight")
+        save_figure(fig, out, dpi=110, bbox_inches="tight")
     except OSError as e:
         raise HeightMapError(f"height map: cannot write {out}: {e.strerror or e}") from None
     return out

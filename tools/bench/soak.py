@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import development as mavlink
@@ -117,14 +119,21 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, default=60.0, help="simulated minutes (default 60)")
     ap.add_argument("--vehicles", type=int, default=3)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="the run folder (default: a temporary one, removed at the end)")
     args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="sfly-soak-") as tmp:
+        return soak(args, args.out or Path(tmp))
+
+
+def soak(args, out: Path) -> int:
     import logging
     logging.basicConfig(level=logging.ERROR)
     from common.config import PlanStep, Scenario
     from tools.sim import Simulation
     sc = dataclasses.replace(Scenario(), vehicles=args.vehicles, seed=args.seed, spacing_m=10.0,
                              plan=(PlanStep(1.0, "arm"), PlanStep(1.5, "takeoff", 3.0))).validate()
-    sim = Simulation(sc, gcs_url=None, speed=0, state_root=None)
+    sim = Simulation(sc, gcs_url=None, speed=0, state_root=None, out_dir=out)    # a run folder, as a user's run
     gcs = [Gcs(v, k) for k, v in enumerate(sim.vehicles)]
     step_us = 1_000_000 // sc.hil_rate_hz
     end_us = int(args.minutes * 60e6)
@@ -170,6 +179,13 @@ def main(argv=None) -> int:
               f"target under 5 %); exchange p99 minutes 2-6 {p99_first:.0f} us, last 5 {p99_last:.0f} us "
               f"({p99_last / p99_first:.2f}x); GCS messages per minute {per_min.min()}..{per_min.max()}; "
               f"bad CRCs {rows[-1]['bad']}; missions failed {rows[-1]['failed']}")
+    t0 = time.monotonic()
+    sim.finish()
+    from tools.recorder import read_tum
+    sizes = {p.relative_to(out).as_posix(): p.stat().st_size for p in sorted(out.rglob("*")) if p.is_file()}
+    truth_rows = [len(read_tum(sim.vehicle_folder(v.sysid) / "groundtruth.tum")) for v in sim.vehicles]
+    print(f"run folder closed in {time.monotonic() - t0:.1f} s: groundtruth.tum rows {truth_rows}; "
+          + ", ".join(f"{k} {v / 1e6:.1f} MB" for k, v in sizes.items() if v > 1e6))
     return 0
 
 

@@ -43,6 +43,7 @@ from autopilot.position import PositionControlGains
 from autopilot.position_estimator import PositionEstimator
 from autopilot.telemetry import DEFAULT_RATES_HZ
 from common.errors import SflyError
+from common.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -414,7 +415,6 @@ class ParamStore:
                 if v != d.default:
                     data[d.name] = v
             path = self.path
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 if self._corrupt and path.exists():
@@ -422,18 +422,11 @@ class ParamStore:
                     os.replace(path, keep)
                     log.warning("parameter file %s: kept the unreadable file as %s", path, keep)
                 self._corrupt = False
-                with open(tmp, "w", encoding="utf-8") as f:
-                    json.dump(data, f, indent=1, sort_keys=True)
-                    f.write("\n")
-                    f.flush()
-                    os.fsync(f.fileno())
-                os.replace(tmp, path)
+                atomic_write(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
             except OSError as exc:
-                try:
-                    tmp.unlink()
-                except OSError:
-                    pass
                 raise ParamError(f"cannot write parameter file {path}: {exc.strerror or exc}") from None
+            except SflyError as exc:          # atomic_write's "cannot write PATH: why"
+                raise ParamError(str(exc).replace("cannot write ", "cannot write parameter file ", 1)) from None
 
     def _load(self) -> None:
         path = self.path

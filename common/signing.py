@@ -66,7 +66,6 @@ import hmac
 import logging
 import os
 import stat
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +74,7 @@ from typing import Callable
 from pymavlink.dialects.v20 import development as mavlink
 
 from common.errors import SflyError
+from common.files import atomic_write, fsync_dir
 
 log = logging.getLogger(__name__)
 
@@ -326,27 +326,14 @@ class KeyStore:
         if len(key) != KEY_LEN:
             raise SflyError(f"signing key must be {KEY_LEN} bytes, got {len(key)}")
         path = self.path_for(sysid)
-        tmp = None
         try:
             path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")   # mode 0600
-            try:
-                os.fchmod(fd, 0o600)
-                os.write(fd, key.hex().encode("ascii") + b"\n")
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
-            tmp = None
-            _fsync_dir(path.parent)
         except OSError as exc:
             raise SflyError(f"cannot write signing key {path}: {exc.strerror or exc}") from None
-        finally:
-            if tmp is not None:
-                try:
-                    os.unlink(tmp)
-                except OSError:
-                    pass
+        try:
+            atomic_write(path, key.hex().encode("ascii") + b"\n", mode=0o600)       # never readable by others
+        except SflyError as exc:
+            raise SflyError(f"signing key: {exc}") from None
         return path
 
     def generate(self, sysid: int) -> bytes:
@@ -363,18 +350,7 @@ class KeyStore:
             return False
         except OSError as exc:
             raise SflyError(f"cannot remove signing key {path}: {exc.strerror or exc}") from None
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
         return True
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.files import atomic_write
+
 log = logging.getLogger(__name__)
 
 
@@ -577,9 +579,7 @@ class FcuPart:
         for w in self.tlogs:
             w.close()
         path = self.job.out / "fcu.json"
-        tmp = path.with_suffix(".part")
-        tmp.write_text(json.dumps(_mission()._jsonable(d), indent=1) + "\n")
-        os.replace(tmp, path)
+        atomic_write(path, json.dumps(_mission()._jsonable(d), indent=1) + "\n", fsync=False)
         for link in self.links:
             link.close()
         self.sim_ep.link.close()

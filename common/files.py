@@ -11,15 +11,15 @@
   there a kill inside a write(2) can cut the last line, and only at a page boundary, which is
   how a reader tells a cut line from a last line without its newline (cut_at_page).
 - The run manifest (manifest.json): written last, atomically, when a run folder is complete. It
-  lists every file of the folder with its size; is_complete() is how a campaign or a user tells
-  a finished run from one that was killed (a folder without it, or whose files differ from it).
+  lists every file of the folder (names only, so that two runs of one seed write the same
+  manifest); is_complete() is how a campaign or a user tells a finished run from one that was
+  killed (a folder without it, or with a listed file missing).
 """
 from __future__ import annotations
 
 import json
 import os
 import tempfile
-import time
 from pathlib import Path
 
 from common.errors import SflyError
@@ -27,6 +27,8 @@ from common.errors import SflyError
 PAGE_BYTES = 4096
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "sfly-run/1"
+_UMASK = os.umask(0)
+os.umask(_UMASK)              # (read once, at import: os.umask can only be read by setting it)
 
 
 def fsync_dir(path: Path) -> None:
@@ -52,8 +54,7 @@ def atomic_write(path: Path, data: bytes | str, *, mode: int | None = None, fsyn
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
-            if mode is not None:
-                os.fchmod(fd, mode)
+            os.fchmod(fd, mode if mode is not None else 0o666 & ~_UMASK)   # mkstemp's 0600 otherwise
             view = memoryview(data)
             while view:
                 view = view[os.write(fd, view):]
@@ -176,21 +177,18 @@ def cut_at_page(size_bytes: int, last_line: str) -> bool:
 
 # --------------------------------------------------------------------------- the run manifest
 def write_manifest(folder: Path, *, command: str, extra: dict | None = None) -> Path:
-    """manifest.json: every file under `folder` (but itself) with its size, written last and
-    atomically. Call it when everything else of the run folder is closed."""
+    """manifest.json: every file under `folder` (but itself), written last and atomically. Call
+    it when everything else of the run folder is closed."""
     folder = Path(folder)
-    files = {}
-    for p in sorted(folder.rglob("*")):
-        if p.is_file() and p.name != MANIFEST and not p.name.endswith(".tmp"):
-            files[p.relative_to(folder).as_posix()] = p.stat().st_size
-    body = {"format": MANIFEST_FORMAT, "complete": True, "command": command,
-            "finished_unix_s": round(time.time(), 3), "files": files} | (extra or {})
+    files = [p.relative_to(folder).as_posix() for p in sorted(folder.rglob("*"))
+             if p.is_file() and p.name != MANIFEST and not p.name.endswith(".tmp")]
+    body = {"format": MANIFEST_FORMAT, "complete": True, "command": command, "files": files} | (extra or {})
     return atomic_write(folder / MANIFEST, json.dumps(body, indent=1) + "\n")
 
 
 def is_complete(folder: Path) -> tuple[bool, str]:
-    """(True, "") when `folder` holds a manifest and every file it lists, at its size; else
-    (False, why) in one line."""
+    """(True, "") when `folder` holds a manifest and every file it lists; else (False, why) in
+    one line."""
     folder = Path(folder)
     path = folder / MANIFEST
     if not path.is_file():
@@ -198,16 +196,12 @@ def is_complete(folder: Path) -> tuple[bool, str]:
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
         files = m["files"]
-        if m.get("format") != MANIFEST_FORMAT or not isinstance(files, dict):
+        if m.get("format") != MANIFEST_FORMAT or not isinstance(files, list) \
+                or not all(isinstance(n, str) for n in files):
             raise ValueError("not an sfly run manifest")
     except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         return False, f"{path}: unreadable ({exc})"
-    for name, size in files.items():
-        p = folder / name
-        try:
-            actual = p.stat().st_size
-        except OSError:
+    for name in files:
+        if not (folder / name).is_file():
             return False, f"{folder}: {name} is listed in {MANIFEST} but missing"
-        if actual != size:
-            return False, f"{folder}: {name} is {actual} bytes, {MANIFEST} says {size}"
     return True, ""

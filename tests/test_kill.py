@@ -51,11 +51,10 @@ def test_a_finished_run_is_complete_and_check_says_nothing(tmp_path):
     assert m["command"] == "sim" and {"hil.tlog", "groundtruth.tum", "run.rrd", "config.json"} <= set(m["files"])
     ok = subprocess.run(SFLY + ["check", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0 and ok.stdout == "" and ok.stderr == ""
-    # a file changed after the manifest: no longer complete, and said in one line
-    with open(out / "groundtruth.tum", "a") as f:
-        f.write("# appended\n")
+    # a listed file gone: no longer complete, and said in one line
+    (out / "flight.png").unlink()
     bad = subprocess.run(SFLY + ["check", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 1 and "groundtruth.tum is" in bad.stdout and len(bad.stdout.splitlines()) == 1
+    assert bad.returncode == 1 and "flight.png is listed" in bad.stdout and len(bad.stdout.splitlines()) == 1
     # a corrupt file: exit 2, the file named
     (out / "config.json").write_text("{not json")
     r = check_folder(out)

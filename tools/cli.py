@@ -466,8 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", help="scenario TOML file (origin, sensors, parameters)")
     f.set_defaults(func=cmd_fly)
 
-    from tools import cao as cao_cli, companion as companion_cli, groundstation as groundstation_cli, \
-        localise as localise_cli, map as map_cli, mission as mission_cli, params_cli, runcheck
+    from tools import campaign as campaign_cli, cao as cao_cli, companion as companion_cli, \
+        groundstation as groundstation_cli, localise as localise_cli, map as map_cli, mission as mission_cli, \
+        params_cli, runcheck
     companion_cli.register(sub)
     mission_cli.register(sub)
     map_cli.register(sub)
@@ -476,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     groundstation_cli.register(sub)
     params_cli.register(sub)
     runcheck.register(sub)
+    campaign_cli.register(sub)
     sub.add_parser("keys", help="MAVLink 2 signing keys per vehicle (sfly keys --help)", add_help=False)
 
     sub.add_parser("faultproxy", help="a faulty link between two nodes: loss, delay, duplication, reordering, "

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.files import save_figure
+from common.files import atomic_write, save_figure, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,8 @@ def cmd_map(args) -> int:
     with _timed(res, "rerun"):
         write_rerun(res, out / "map.rrd")
     summary = summarise(res, time.perf_counter() - t0)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n", fsync=False)
+    write_manifest(out, command="map")
     for w in res.warnings:
         log.warning(w)
     print(summary_line(summary))

@@ -48,6 +48,7 @@ import numpy as np
 from common.config import PlanStep, Scenario, SensorSwitches
 from common.errors import SflyError
 from common.files import atomic_write, write_manifest
+from tools.procs import kill_all, stop
 
 log = logging.getLogger(__name__)
 
@@ -393,18 +394,11 @@ def run_mission(out: Path, o: MissionOptions = MissionOptions(), *, prefix=None,
             try:
                 g.wait(timeout=60.0)                      # it ends once every vehicle has come and gone
             except subprocess.TimeoutExpired:
-                g.send_signal(signal.SIGINT)              # (one never came): it writes what it has
-                try:
-                    g.wait(timeout=120.0)
-                except subprocess.TimeoutExpired:
-                    g.kill()
+                stop(g, signal.SIGINT, 120.0)             # (one never came): it writes what it has
             rest = g.stdout.read()
             logs["ground"].write(first.get("ground", "") + rest)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs.values())
         for f in logs.values():
             f.close()
     results, gsum = read_parts(out, o)

@@ -28,6 +28,7 @@ import collections
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SflyError
+from tools.procs import kill_all, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 AUTOSTART = 22100
@@ -277,17 +279,12 @@ def run_case(build, out, case: str, *, speed: float = 0.0, duration_s: float = 9
         gcs.command(gcs.M.MAV_CMD_NAV_LAND)
         gcs.sleep_sim(8.0)
         res["texts"] = [t for _, t in gcs.texts][-20:]
-        procs[0].terminate()                  # the bridge first (SIGTERM: it closes its run folder), then PX4
-        procs[0].wait(timeout=60)
-        procs[1].terminate()
-        procs[1].wait(timeout=30)
+        stop(procs[0], signal.SIGTERM, 60.0)   # the bridge first (SIGTERM: it closes its run folder), then PX4
+        stop(procs[1], signal.SIGTERM, 30.0)
     finally:
         if gcs is not None:
             gcs.close()
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs)
         for f in logs:
             f.close()
         if relay is not None:

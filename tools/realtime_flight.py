@@ -27,6 +27,7 @@ import numpy as np
 
 from common.errors import SflyError
 from common.links import free_port
+from tools.procs import kill_all, stop
 
 ROOT = Path(__file__).resolve().parents[1]
 SERIAL_BAUD = 921_600
@@ -94,17 +95,9 @@ def run(out: Path, *, trajectory: str = "short", seed: int = 1, duration_s: floa
                 raise SflyError(f"the realtime flight did not end in {wall_limit:.0f} s")
             time.sleep(0.1)
         for name in ("companion", "bridge", "autopilot"):
-            if procs[name].poll() is None:
-                procs[name].send_signal(signal.SIGINT)
-                try:
-                    procs[name].wait(timeout=30.0)
-                except subprocess.TimeoutExpired:
-                    procs[name].kill()
+            stop(procs[name], signal.SIGINT, 30.0)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs.values())
         for f in logs.values():
             f.close()
         if pair is not None:

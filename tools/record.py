@@ -223,7 +223,8 @@ def _one_vehicle_simulation(sc: Scenario, sysid: int, world):
 def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo: bool = True,
            scenario: Scenario | None = None, path: SurveyPath | None = None, world: str | None = None,
            sysid: int = 1, vo: bool = False, terrain=None, stop_after_survey: bool = False,
-           render_threads: int | None = None, start_s: float = START_S, path_seed: int | None = None) -> dict:
+           render_threads: int | None = None, start_s: float = START_S, path_seed: int | None = None,
+           finish_folder: bool = True) -> dict:
     """Fly `path` (default: the seeded survey, planned clear of the world's structures) with vehicle
     `sysid` over the scenario's world (default: the firefighter area) and write the EuRoC folder
     `out`, with the onboard VO's vo0/ if `vo`. `path` is in the vehicle's local NED; the survey
@@ -333,7 +334,6 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
             vo_summary = prof.timed("vo", onboard.close)()
         prof.timed("close", writer.close)()
         rrd.close()
-    write_manifest(out, command="record")           # last: the data set is complete
     wall = time.monotonic() - t0
     length = float(np.sum(np.linalg.norm(np.diff(path.waypoints[:, :3], axis=0), axis=1)))
     # the simulation step holds the cameras (render, sensor, and the sinks: the writer's hand-over,
@@ -344,12 +344,16 @@ def record(out: Path, *, seed: int = 1, duration_s: float | None = None, stereo:
     stages["encode (writer thread)"] = (round(writer.encode_s, 3), round(writer.encode_cpu_s, 3))
     timing = {"total_s": time.monotonic() - t_start, "setup_s": t0 - t_start, "loop_s": wall,
               "loop_cpu_s": time.process_time() - cpu0, "stages_wall_cpu_s": stages}
-    return {"vehicle": out.name, "sysid": v.sysid, "sim_time_s": sim.t_us * 1e-6, "wall_time_s": wall,
+    summary = {"vehicle": out.name, "sysid": v.sysid, "sim_time_s": sim.t_us * 1e-6, "wall_time_s": wall,
             "frames": sum(v.cameras.frames.values()), "camera_frames": dict(v.cameras.frames),
             "render_wall_s": v.cameras.render_s, "cameras": list(names), "path_length_m": length,
             "path_duration_s": path.duration_s(), "survey_completed": node.done,
             "landed": not v.fcu.commander.armed, "collisions": v.bridge.collisions,
             "pad_ne_m": [float(x) for x in offset[:2]], "vo": vo_summary, "timing": timing}
+    if finish_folder:                                # record.json (the summary), then the manifest: complete
+        atomic_write(out / "record.json", json.dumps(summary, indent=1, default=str) + "\n", fsync=False)
+        write_manifest(out, command="record")
+    return summary
 
 
 class _Profile:
@@ -416,7 +420,8 @@ def _run_job(job: VehicleJob) -> dict:
     cv2.setNumThreads(1)          # the vehicles' processes share the cores; OpenCV's own pool would only contend
     return record(job.out, seed=job.seed, duration_s=job.duration_s, stereo=job.stereo, scenario=job.scenario,
                   path=job.path, world=job.world, sysid=job.sysid, vo=job.vo,
-                  stop_after_survey=job.stop_after_survey, render_threads=job.render_threads, start_s=job.start_s)
+                  stop_after_survey=job.stop_after_survey, render_threads=job.render_threads, start_s=job.start_s,
+                  finish_folder=False)        # the team's record.json and manifest.json close the whole folder
 
 
 def _child(job: VehicleJob, conn) -> None:

@@ -2,8 +2,9 @@
 setpoints and motor commands.
 
 With a run folder, samples go to their files as they come: groundtruth.tum a second of rows at a
-time (whole lines only, so a killed run leaves a file evo reads to its last line), run.rrd a
-second of Rerun columns at a time (`send_columns`). What stays in memory is bounded: a decimated
+time (whole lines only, so a killed run leaves a file evo reads to its last line), run.rrd 20 s
+of Rerun columns at a time (`send_columns`; fewer, larger chunks keep the recording's footer
+index small). What stays in memory is bounded: a decimated
 copy of each series for the figures (Rows with a cap) and the summary's running figures
 (HoverStats, the altitudes). Without a run folder the record is the only copy and is kept whole."""
 from __future__ import annotations
@@ -20,7 +21,10 @@ from common.files import LineFile, atomic_write
 log = logging.getLogger(__name__)
 
 FIGURE_ROWS = 8192          # the rows of each series kept for the figures when the files hold the rest
-FLUSH_S = 1.0               # how much of the run a flush to groundtruth.tum and run.rrd carries
+FLUSH_S = 1.0               # how much of the run a flush to groundtruth.tum carries
+RERUN_FLUSH_S = 20.0        # ... and to run.rrd: each send_columns is a chunk, and a recording keeps an
+                            # index entry per chunk in memory for its footer (~0.5 kB: measured 0.27 MB
+                            # a vehicle-minute with 1 s chunks, 0.035 MB with 10 s)
 
 
 class Rows:
@@ -175,6 +179,7 @@ class VehicleRecord:
         self.offset_ned_m = tuple(float(x) for x in offset_ned_m)
         self._rr = (Rows(8), Rows(1 + n_motors), Rows(4)) if recording is not None else None
         self._flush_at_s = FLUSH_S
+        self._rr_flush_at_s = RERUN_FLUSH_S
 
     def add_truth(self, t_s: float, p_ned_m, q_wxyz) -> None:
         row = (t_s, p_ned_m[0], p_ned_m[1], p_ned_m[2], q_wxyz[0], q_wxyz[1], q_wxyz[2], q_wxyz[3])
@@ -189,8 +194,11 @@ class VehicleRecord:
         if self._rr is not None:
             self._rr[0].append(row)
         if t_s >= self._flush_at_s:
-            self.flush()
             self._flush_at_s = t_s + FLUSH_S
+            rerun = t_s >= self._rr_flush_at_s
+            if rerun:
+                self._rr_flush_at_s = t_s + RERUN_FLUSH_S
+            self.flush(rerun=rerun)
 
     def add_motors(self, t_s: float, u) -> None:
         self.motors.append((t_s, *u))
@@ -203,11 +211,11 @@ class VehicleRecord:
         if self._rr is not None:
             self._rr[2].append((t_s, *p_ned_m))
 
-    def flush(self) -> None:
-        """What has come so far to groundtruth.tum and run.rrd."""
+    def flush(self, rerun: bool = True) -> None:
+        """What has come so far to groundtruth.tum and (`rerun`) run.rrd."""
         if self.tum is not None:
             self.tum.flush()
-        if self._rr is not None:
+        if rerun and self._rr is not None:
             truth, motors, setpoints = (np.asarray(r) for r in self._rr)
             for r in self._rr:
                 r.clear()

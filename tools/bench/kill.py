@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.links import free_port
+from tools.procs import stop
 
 ROOT = Path(__file__).resolve().parents[2]
 SFLY = [sys.executable, "-m", "tools.cli"]
@@ -60,14 +61,7 @@ def _first_file(folder: Path) -> bool:
 
 def _reap(*procs: subprocess.Popen) -> None:
     for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=10)
+        stop(p, signal.SIGTERM, 20.0)
 
 
 def _wait_first_file(folder: Path, procs) -> bool:

@@ -1,0 +1,63 @@
+"""Campaign throughput: the same 8-cell campaign (`sfly sim`, one vehicle, 20 simulated seconds,
+no cameras) with 1 and with 2 workers on the embedded Dask LocalCluster, and the per-cell
+overhead of the scheduler and the cell's process against the run itself.
+
+    python -m tools.bench.campaign [--cells 8] [--duration 20]
+
+Target (issue 22): 2 workers within 10 % of twice the throughput of one on two cores.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run(folder: Path, cells: int, duration_s: float, workers: int) -> dict:
+    f = folder / f"w{workers}.toml"
+    f.write_text(f'job = "sim"\nargs = ["--vehicles", "1", "--duration", "{duration_s:g}"]\n'
+                 f'[matrix]\nseed = {list(range(1, cells + 1))}\n')
+    out = folder / f"w{workers}"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "campaign", str(f), "--out", str(out),
+                        "--workers", str(workers)], cwd=ROOT, capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"campaign with {workers} workers failed: {(r.stderr or r.stdout).strip()[-300:]}")
+    with open(out / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    cell = [float(x["cell_wall_s"]) for x in rows]
+    own = [float(x["wall_time_s"]) for x in rows]                # the run's own loop, from its summary
+    return {"workers": workers, "wall_s": wall, "cells_per_min": 60.0 * cells / wall,
+            "cell_s": statistics.median(cell), "run_s": statistics.median(own),
+            "overhead_s": statistics.median(c - o for c, o in zip(cell, own))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.bench.campaign", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cells", type=int, default=8)
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per cell (default 20)")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="sfly-bench-campaign-") as d:
+        res = [run(Path(d), args.cells, args.duration, w) for w in (1, 2)]
+    print(f"{args.cells} cells of sfly sim --duration {args.duration:g} (one vehicle, no cameras)")
+    print("workers  wall s  cells/min  cell median s  its run s  overhead per cell s")
+    for r in res:
+        print(f"{r['workers']:7d} {r['wall_s']:7.1f} {r['cells_per_min']:10.2f} {r['cell_s']:14.2f} {r['run_s']:10.2f} "
+              f"{r['overhead_s']:20.2f}")
+    ratio = res[1]["cells_per_min"] / res[0]["cells_per_min"]
+    print(f"throughput 2 workers / 1 worker: {ratio:.2f}x (target at least 1.8x: within 10 % of 2x); "
+          f"overhead per cell {res[0]['overhead_s']:.2f} s against its run's {res[0]['run_s']:.2f} s "
+          f"(process start-up, imports, the run folder's closing, Dask)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -104,6 +105,7 @@ def _token(v) -> str:
 
 
 # --------------------------------------------------------------------------- plan
+@functools.lru_cache(maxsize=None)
 def _job_options(job: str) -> dict[str, object]:
     """--option -> its argparse action, for the job's sub-command."""
     from tools.cli import build_parser
@@ -253,12 +255,8 @@ def plan(c: Campaign, out: Path) -> None:
         if old.get("digest") != c.digest:
             raise CampaignError(f"{out} holds another campaign ({old.get('name')!r}, {old.get('file')}): "
                                 "choose another --out")
-    elif (out / "runs").exists() or any(out.iterdir()):
+    elif any(out.iterdir()):                  # run folders of something else: not ours to overwrite
         raise CampaignError(f"{out} is not empty and holds no campaign.json: choose another --out")
-    for cell in c.cells:
-        folder = out / "runs" / cell.name
-        if folder.exists() and _cell_record(out, cell) is None and any(folder.iterdir()):
-            raise CampaignError(f"{folder} is in the way: a run folder this campaign did not start")
     (out / "scenarios").mkdir(exist_ok=True)
     import tomli_w
     for cell in c.cells:
@@ -309,7 +307,8 @@ def run_cell(cmd: list[str], folder: str, log_path: str, timeout_s: float | None
     t0 = tm.monotonic()
     env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
     with open(log_path, "w") as logf:
-        p = sp.Popen(cmd, cwd=cwd, stdout=logf, stderr=sp.STDOUT, env=env, start_new_session=True)
+        # (in the campaign's process group: a Ctrl-C of the campaign reaches the cells too)
+        p = sp.Popen(cmd, cwd=cwd, stdout=logf, stderr=sp.STDOUT, env=env)
         try:
             rc = p.wait(timeout=timeout_s)
             status = "done" if rc == 0 else "failed"

@@ -3,7 +3,8 @@ every simulated minute each vehicle's GCS (its own link, the SR_* streams) uploa
 mission and starts it (the mission micro-service), sets and reads parameters, then streams
 offboard position setpoints and switches to OFFBOARD, then back to HOLD. Every simulated minute
 it prints the process's memory (RSS), the wall time per HIL exchange of the three vehicles
-(median, p99, max) and the counters (messages each way, bad CRCs, missions uploaded / failed,
+(median, p99, max; and the p99 of its CPU time, which other tenants of a shared machine do not
+stretch) and the counters (messages each way, bad CRCs, missions uploaded / failed,
 parameters acknowledged, offboard entries), and at the end checks the issue's targets: memory
 flat (under 5 % growth after the first 5 minutes), p99 flat, no counter drifting.
 
@@ -141,31 +142,36 @@ def soak(args, out: Path) -> int:
     lat: list[float] = []
     next_report_us = 60_000_000
     print(f"soak: {args.vehicles} vehicles, {args.minutes:.0f} simulated minutes at {sc.hil_rate_hz} Hz")
-    print(" min   RSS MB   exch med us   p99 us   max us   msgs in/out (all GCS)   bad CRC  missions ok/failed  "
-          "params  offboard  modes")
+    print(" min   RSS MB   exch med us   p99 us   max us  CPU p99 us   msgs in/out (all GCS)   bad CRC  "
+          "missions ok/failed  params  offboard  modes")
     w_start = time.monotonic()
+    cpu: list[float] = []
     while sim.t_us < end_us:
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.thread_time()
         sim.run((sim.t_us + step_us) * 1e-6)
         lat.append(time.perf_counter() - w0)
+        cpu.append(time.thread_time() - c0)
         t_s = sim.t_us * 1e-6
         for g in gcs:
             g.spin(t_s)
         if sim.t_us >= next_report_us:
             next_report_us += 60_000_000
             a = np.array(lat) * 1e6
-            lat = []
+            c = np.array(cpu) * 1e6
+            lat, cpu = [], []
             rx = sum(g.ep.rx_messages for g in gcs)
             tx = sum(g.ep.tx_messages for g in gcs)
             bad = sum(g.ep.rx_bad_crc for g in gcs)
             row = {"minute": round(t_s / 60), "rss_mb": rss_mb(), "median_us": float(np.median(a)),
                    "p99_us": float(np.percentile(a, 99)), "max_us": float(a.max()), "rx": rx, "tx": tx, "bad": bad,
+                   "cpu_p99_us": float(np.percentile(c, 99)),
                    "ok": sum(g.uploaded for g in gcs), "failed": sum(g.failed for g in gcs),
                    "params": sum(g.params_acked for g in gcs), "offboard": sum(g.offboard_entries for g in gcs),
                    "modes": ",".join(v.fcu.commander.mode.name for v in sim.vehicles)}
             rows.append(row)
             print(f"{row['minute']:4d} {row['rss_mb']:8.1f} {row['median_us']:12.0f} {row['p99_us']:8.0f} "
-                  f"{row['max_us']:8.0f}   {rx:10d} / {tx:<10d} {bad:8d}  {row['ok']:6d} / {row['failed']:<6d}  "
+                  f"{row['max_us']:8.0f} {row['cpu_p99_us']:11.0f}   {rx:10d} / {tx:<10d} {bad:8d}  "
+                  f"{row['ok']:6d} / {row['failed']:<6d}  "
                   f"{row['params']:7d} {row['offboard']:8d}  {row['modes']}", flush=True)
     wall = time.monotonic() - w_start
     print(f"soak: {args.minutes:.0f} simulated minutes in {wall / 60:.1f} min of wall time")
@@ -174,10 +180,13 @@ def soak(args, out: Path) -> int:
         growth = 100.0 * (rows[-1]["rss_mb"] - base["rss_mb"]) / base["rss_mb"]
         p99_first = np.median([r["p99_us"] for r in rows[1:6]])
         p99_last = np.median([r["p99_us"] for r in rows[-5:]])
+        cpu_first = np.median([r["cpu_p99_us"] for r in rows[1:6]])
+        cpu_last = np.median([r["cpu_p99_us"] for r in rows[-5:]])
         per_min = np.diff([r["rx"] for r in rows])
         print(f"memory after minute 5: {base['rss_mb']:.1f} -> {rows[-1]['rss_mb']:.1f} MB ({growth:+.2f} %; "
               f"target under 5 %); exchange p99 minutes 2-6 {p99_first:.0f} us, last 5 {p99_last:.0f} us "
-              f"({p99_last / p99_first:.2f}x); GCS messages per minute {per_min.min()}..{per_min.max()}; "
+              f"({p99_last / p99_first:.2f}x; in CPU time {cpu_first:.0f} -> {cpu_last:.0f} us, "
+              f"{cpu_last / cpu_first:.2f}x); GCS messages per minute {per_min.min()}..{per_min.max()}; "
               f"bad CRCs {rows[-1]['bad']}; missions failed {rows[-1]['failed']}")
     t0 = time.monotonic()
     sim.finish()

@@ -3,10 +3,11 @@ every simulated minute each vehicle's GCS (its own link, the SR_* streams) uploa
 mission and starts it (the mission micro-service), sets and reads parameters, then streams
 offboard position setpoints and switches to OFFBOARD, then back to HOLD. Every simulated minute
 it prints the process's memory (RSS), the wall time per HIL exchange of the three vehicles
-(median, p99, max; and the p99 of its CPU time, which other tenants of a shared machine do not
-stretch) and the counters (messages each way, bad CRCs, missions uploaded / failed,
-parameters acknowledged, offboard entries), and at the end checks the issue's targets: memory
-flat (under 5 % growth after the first 5 minutes), p99 flat, no counter drifting.
+(median, p99, max; and the p99 of its CPU time, which tells other processes' load from the
+machine's own speed: on a virtual machine both stretch) and the counters (messages each way,
+bad CRCs, missions uploaded / failed, parameters acknowledged, offboard entries), and at the end
+checks the issue's targets: memory flat (under 5 % growth after the first 5 minutes), p99 flat,
+no counter drifting.
 
     python -m tools.bench.soak [--minutes 60] [--vehicles 3] [--seed 1]
 """

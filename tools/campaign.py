@@ -304,8 +304,11 @@ def run_cell(cmd: list[str], folder: str, log_path: str, timeout_s: float | None
     folder_p = Path(folder)
     if folder_p.exists():
         shutil.rmtree(folder_p)                 # an unfinished run of this cell: start it again
-    t0 = tm.monotonic()
-    env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+    t0, started = tm.monotonic(), tm.time()
+    # one BLAS / OpenMP thread a cell: the workers are the parallelism (cells contend less, and a
+    # cell's sums are the same whatever the machine's core count)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0", OMP_NUM_THREADS="1",
+               OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with open(log_path, "w") as logf:
         # (in the campaign's process group: a Ctrl-C of the campaign reaches the cells too)
         p = sp.Popen(cmd, cwd=cwd, stdout=logf, stderr=sp.STDOUT, env=env)
@@ -319,7 +322,7 @@ def run_cell(cmd: list[str], folder: str, log_path: str, timeout_s: float | None
     wall = tm.monotonic() - t0
     lines = [ln for ln in Path(log_path).read_text(errors="replace").splitlines() if ln.strip()]
     return {"status": status, "exit_code": rc, "wall_s": round(wall, 3), "last_line": lines[-1][:300] if lines else "",
-            "command": cmd}
+            "command": cmd, "started_unix_s": round(started, 3), "ended_unix_s": round(tm.time(), 3)}
 
 
 def _client(workers: int | None, scheduler: str | None):

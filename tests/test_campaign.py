@@ -136,3 +136,15 @@ def test_a_folder_of_another_campaign_and_an_unreachable_scheduler(smallest, tmp
     r = campaign(tmp_path / "other.toml", tmp_path / "out", "--scheduler", f"tcp://127.0.0.1:{port}", timeout=120)
     assert r.returncode != 0 and f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "out" / "runs").exists()
+
+
+def test_relative_paths_mean_what_they_mean_by_hand(tmp_path):
+    """Run from another directory: --out, the base scenario and the cells' args are relative to it."""
+    (tmp_path / "base.toml").write_text("duration_s = 2.0\n")
+    (tmp_path / "c.toml").write_text('job = "sim"\nscenario = "base.toml"\n[matrix]\n"scenario.seed" = [3]\n')
+    r = subprocess.run(SFLY + ["campaign", "c.toml", "--out", "out", "--workers", "1"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    (cell,) = rows(tmp_path / "out")
+    assert cell["status"] == "done" and float(cell["sim_time_s"]) == 2.0
+    assert is_complete(tmp_path / "out" / "runs" / cell["cell"]) == (True, "")

@@ -52,7 +52,6 @@ from common.files import atomic_write, is_complete
 
 log = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parents[1]
 JOBS = ("sim", "fly", "record", "cao", "map", "mission")
 FORMAT = "sfly-campaign/1"
 KNOWN_KEYS = {"job", "args", "matrix", "cells", "timeout_s", "scenario", "figures", "name"}
@@ -367,8 +366,9 @@ def run(c: Campaign, out: Path, *, workers: int | None = None, scheduler: str | 
         futures = {}
         for cell in todo:
             cmd = cell_command(c, cell, out)
+            # (in the campaign's working directory: relative paths in args mean what they mean by hand)
             f = client.submit(run_cell, cmd, str(out / "runs" / cell.name), str(out / "runs" / f"{cell.name}.log"),
-                              c.timeout_s, str(ROOT), key=f"{c.digest}-{cell.name}", pure=False)
+                              c.timeout_s, os.getcwd(), key=f"{c.digest}-{cell.name}", pure=False)
             futures[f] = cell
         t0 = time.monotonic()
         walls: list[float] = []
@@ -598,7 +598,7 @@ def report(c: Campaign, out: Path, rows: list[dict]) -> Path:
 # --------------------------------------------------------------------------- command
 def cmd_campaign(args) -> int:
     c = load_campaign(Path(args.file))
-    out = Path(args.out)
+    out = Path(args.out).resolve()           # the cells' processes are told absolute paths
     if args.workers is not None and args.workers < 1:
         raise CampaignError(f"--workers {args.workers}: must be at least 1")
     if args.workers is not None and args.scheduler:

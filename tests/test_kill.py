@@ -67,3 +67,21 @@ def test_check_of_a_missing_folder_is_one_line(tmp_path):
     r = subprocess.run(SFLY + ["check", str(tmp_path / "nowhere")], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode != 0 and "no such run folder" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_euroc_folder_left_at_any_stage_of_its_writer_reads(tmp_path):
+    """The writer's states a kill can leave: just made (no sensor yet), a camera and rows, never closed."""
+    from test_euroc import CAMS, IMU_INFO, synthetic
+    from companion.euroc import EurocWriter
+    w = EurocWriter(tmp_path / "a" / "run", imu=IMU_INFO)
+    r = check_folder(tmp_path / "a" / "run")
+    assert r.readable and not r.complete and "no sensor yet" in r.files[0].note
+    imu, gt, frames = synthetic(n_imu=30, n_frames=3)
+    w.add_camera(CAMS[0])
+    for t, img in frames["cam0"]:
+        w.write_frame("cam0", t, img)
+    w.write_imu(imu)
+    w.write_groundtruth(gt)
+    r = check_folder(tmp_path / "a" / "run")                   # never closed, as after a kill
+    assert r.readable, [c.error for c in r.files]
+    assert r.files[0].records == 3 + len(imu) + len(gt)

@@ -83,8 +83,10 @@ def _tum(path: Path) -> int:
     return ours
 
 
-def _euroc(mav0: Path) -> int:
-    from companion.euroc import GT_DIR, EurocReader
+def _euroc(mav0: Path) -> int | str:
+    from companion.euroc import GT_DIR, IMU_DIR, EurocReader
+    if not any(p.is_dir() and (p.name.startswith("cam") or p.name in (IMU_DIR, GT_DIR)) for p in mav0.iterdir()):
+        return "no sensor yet: the writer stopped before its first"      # nothing was recorded
     r = EurocReader(mav0)
     n = sum(1 for cam in r.cameras for _ in r.frames(cam))
     if (mav0 / "imu0").is_dir():

@@ -11,6 +11,8 @@ from common.links import free_port
 from conftest import ROOT, SFLY
 from tools.campaign import WALL_FIGURES
 
+pytestmark = pytest.mark.xdist_group("wall_clock")       # not beside the real-time loop (test_realtime_vision)
+
 SMALLEST = '''job = "sim"                                  # the sfly sub-command each cell runs
 args = ["--vehicles", "1", "--duration", "20"]
 [matrix]

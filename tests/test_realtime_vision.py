@@ -12,10 +12,15 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from conftest import ROOT, SFLY
 from tools import realtime_flight
 from tools.recorder import read_tum
+
+# The free-running loop keeps to the wall clock; a campaign runs several processes at once: never
+# the two side by side on this machine's two cores (one xdist worker runs the group in turn)
+pytestmark = pytest.mark.xdist_group("wall_clock")
 
 
 def test_the_vision_loop_flies_in_real_time_in_three_processes_over_serial(tmp_path):

@@ -85,6 +85,7 @@ class Campaign:
     figures: list[str] = field(default_factory=list)
     name: str = ""
     digest: str = ""
+    scenarios: dict = field(default_factory=dict)     # cell name -> the scenario TOML it runs (checked)
 
     def to_dict(self) -> dict:
         return {"format": FORMAT, "name": self.name, "file": str(self.file), "job": self.job, "args": self.args,
@@ -183,8 +184,10 @@ def load_campaign(path: Path) -> Campaign:
     blob = json.dumps({k: v for k, v in c.to_dict().items() if k not in ("file", "digest")}, sort_keys=True)
     scen = scenario.read_bytes() if scenario is not None else b""
     c.digest = hashlib.sha256(blob.encode() + scen).hexdigest()[:16]
-    for cell in out:                                  # every scenario a cell would run is valid now
-        _cell_scenario(c, cell)
+    for cell in out:                                  # every scenario a cell would run, checked now
+        text = _cell_scenario(c, cell)
+        if text is not None:
+            c.scenarios[cell.name] = text
     return c
 
 
@@ -210,8 +213,8 @@ def _check_key(key: str, options: dict, where: str, has_scenario: bool) -> None:
                                 "scenario.KEY or a param.NAME")
 
 
-def _cell_scenario(c: Campaign, cell: Cell) -> dict | None:
-    """The scenario TOML data the cell runs (None: the job's own), checked by common.config."""
+def _cell_scenario(c: Campaign, cell: Cell) -> str | None:
+    """The scenario (TOML text) the cell runs (None: the job's own), checked by common.config."""
     keys = {k: v for k, v in cell.values.items() if k.startswith(("scenario.", "param."))}
     if not keys and c.scenario is None:
         return None
@@ -229,17 +232,18 @@ def _cell_scenario(c: Campaign, cell: Cell) -> dict | None:
 
     import tomli_w
     from common.config import load_scenario
+    try:
+        text = tomli_w.dumps(data)
+    except (TypeError, ValueError) as exc:
+        raise CampaignError(f"cell {cell.name}: {exc}") from None
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / f"{cell.name}.toml"
-        try:
-            p.write_text(tomli_w.dumps(data))
-        except (TypeError, ValueError) as exc:
-            raise CampaignError(f"cell {cell.name}: {exc}") from None
+        p.write_text(text)
         try:
             load_scenario(p)
         except SflyError as exc:
             raise CampaignError(f"cell {cell.name}: {str(exc).replace(str(p), 'its scenario')}") from None
-    return data
+    return text
 
 
 def plan(c: Campaign, out: Path) -> None:
@@ -257,11 +261,8 @@ def plan(c: Campaign, out: Path) -> None:
     elif any(out.iterdir()):                  # run folders of something else: not ours to overwrite
         raise CampaignError(f"{out} is not empty and holds no campaign.json: choose another --out")
     (out / "scenarios").mkdir(exist_ok=True)
-    import tomli_w
-    for cell in c.cells:
-        data = _cell_scenario(c, cell)
-        if data is not None:
-            atomic_write(out / "scenarios" / f"{cell.name}.toml", tomli_w.dumps(data), fsync=False)
+    for name, text in c.scenarios.items():
+        atomic_write(out / "scenarios" / f"{name}.toml", text, fsync=False)
     atomic_write(cj, json.dumps(c.to_dict(), indent=1) + "\n", fsync=False)
 
 

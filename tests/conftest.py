@@ -14,15 +14,11 @@ SFLY = [sys.executable, "-m", "tools.cli"]
 def rerun_verify_and_list(rrd: Path) -> str:
     """Check a recording with the viewer's own loader (`rerun rrd verify`) and return `rerun rrd print`'s listing."""
     import os
-    import shutil
-    import subprocess
-    rerun = shutil.which("rerun", path=os.path.dirname(sys.executable))
-    assert rerun, "rerun CLI (from rerun-sdk) not found beside the interpreter"
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    ok = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120, env=env)
-    assert ok.returncode == 0, ok.stderr
-    return subprocess.run([rerun, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120,
-                          env=env).stdout
+    from tools.runcheck import rerun_exe, rerun_verify
+    err = rerun_verify(rrd, footers=True)
+    assert not err, err
+    return subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, RERUN_ANALYTICS="0")).stdout
 
 
 def wait_until(cond, timeout_s: float = 3.0, poll_s: float = 0.01) -> bool:

@@ -1,7 +1,6 @@
 """Closed-loop flights in one process, in simulation time, with sensor noise on."""
 import dataclasses
 import math
-import threading
 import time
 
 import numpy as np
@@ -10,6 +9,7 @@ from pymavlink import mavutil
 
 from common.config import Scenario
 from common.links import memory_pair
+from conftest import running_sim
 from tools.recorder import read_tum
 from tools.sim import Simulation, hover_stats
 
@@ -138,68 +138,54 @@ def test_garbage_on_the_hil_link_is_skipped_and_counted():
 
 def test_pymavlink_gcs_arms_takes_off_reads_telemetry_lands(udp_port):
     sc = dataclasses.replace(NOISY, plan=(), duration_s=None)
-    sim = Simulation(sc, gcs_url=f"udpout:127.0.0.1:{udp_port}", speed=3.0)
-    stop = threading.Event()
-    failure = []
-
-    def fly():
-        try:
-            sim.run(None, should_stop=stop.is_set)
-        except Exception as exc:     # surfaced in the main thread
-            failure.append(exc)
-
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{udp_port}", source_system=255, source_component=190)
-    th = threading.Thread(target=fly, daemon=True)
-    th.start()
-    try:
-        hb = gcs.wait_heartbeat(timeout=10)
-        assert hb is not None and hb.type == mavutil.mavlink.MAV_TYPE_HEXAROTOR
-        assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_GENERIC
-        home = gcs.recv_match(type="HOME_POSITION", blocking=True, timeout=10)
-        assert home is not None
+    with running_sim(sc, f"udpout:127.0.0.1:{udp_port}", speed=3.0):      # (its failure re-raised on leaving)
+        try:
+            hb = gcs.wait_heartbeat(timeout=10)
+            assert hb is not None and hb.type == mavutil.mavlink.MAV_TYPE_HEXAROTOR
+            assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_GENERIC
+            home = gcs.recv_match(type="HOME_POSITION", blocking=True, timeout=10)
+            assert home is not None
 
-        def command(cmd, *params):
-            gcs.mav.command_long_send(1, 1, cmd, 0, *params)
-            ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
-            assert ack is not None and ack.command == cmd
-            return ack.result
+            def command(cmd, *params):
+                gcs.mav.command_long_send(1, 1, cmd, 0, *params)
+                ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+                assert ack is not None and ack.command == cmd
+                return ack.result
 
-        # wait for the estimator to have a position before arming
-        assert gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10) is not None
-        assert command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0) == 0
-        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
-        assert hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        assert command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                       home.altitude / 1000.0 + 2.0) == 0
-        deadline = time.monotonic() + 30
-        seen = set()
-        z = 0.0
-        while time.monotonic() < deadline:
-            m = gcs.recv_match(blocking=True, timeout=1)
-            if m is None:
-                continue
-            seen.add(m.get_type())
-            if m.get_type() == "LOCAL_POSITION_NED":
-                z = m.z
-            if z < -1.9 and {"ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS", "BATTERY_STATUS", "HIGHRES_IMU"} <= seen:
-                break
-        assert z < -1.9, z
-        assert {"ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS", "BATTERY_STATUS", "HIGHRES_IMU"} <= seen
-        gp = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
-        assert gp.relative_alt == pytest.approx(2000, abs=150)
-        assert gp.alt == pytest.approx(home.altitude + 2000, abs=150)
-        assert command(mavutil.mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
-        deadline = time.monotonic() + 30
-        disarmed = False
-        while time.monotonic() < deadline and not disarmed:
-            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
-            disarmed = hb is not None and not hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        assert disarmed
-    finally:
-        stop.set()
-        th.join(timeout=10)
-        gcs.close()
-    assert not failure, failure
+            # wait for the estimator to have a position before arming
+            assert gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10) is not None
+            assert command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 0, 0, 0) == 0
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            assert command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                           home.altitude / 1000.0 + 2.0) == 0
+            deadline = time.monotonic() + 30
+            seen = set()
+            z = 0.0
+            while time.monotonic() < deadline:
+                m = gcs.recv_match(blocking=True, timeout=1)
+                if m is None:
+                    continue
+                seen.add(m.get_type())
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    z = m.z
+                if z < -1.9 and {"ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS", "BATTERY_STATUS", "HIGHRES_IMU"} <= seen:
+                    break
+            assert z < -1.9, z
+            assert {"ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS", "BATTERY_STATUS", "HIGHRES_IMU"} <= seen
+            gp = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+            assert gp.relative_alt == pytest.approx(2000, abs=150)
+            assert gp.alt == pytest.approx(home.altitude + 2000, abs=150)
+            assert command(mavutil.mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
+            deadline = time.monotonic() + 30
+            disarmed = False
+            while time.monotonic() < deadline and not disarmed:
+                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+                disarmed = hb is not None and not hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            assert disarmed
+        finally:
+            gcs.close()
 
 
 def test_unknown_command_is_answered_unsupported():

@@ -103,12 +103,17 @@ def _euroc(mav0: Path) -> int | str:
     return n
 
 
-def _rerun_verify(path: Path, footers: bool) -> str:
-    """'' when `rerun rrd verify` accepts the file, else its error."""
+def rerun_exe() -> str:
+    """The rerun CLI (rerun-sdk's, beside this interpreter first)."""
     exe = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
     if exe is None:
         raise ValueError("the rerun CLI is not installed (pip install rerun-sdk)")
-    r = subprocess.run([exe, "rrd", "verify", "--check-footers", str(footers).lower(), str(path)],
+    return exe
+
+
+def rerun_verify(path: Path, footers: bool = True) -> str:
+    """'' when `rerun rrd verify` accepts the file, else its error."""
+    r = subprocess.run([rerun_exe(), "rrd", "verify", "--check-footers", str(footers).lower(), str(path)],
                        capture_output=True, text=True, timeout=300, env=dict(os.environ, RERUN_ANALYTICS="0"))
     if r.returncode == 0:
         return ""
@@ -119,10 +124,10 @@ def _rerun_verify(path: Path, footers: bool) -> str:
 def _rrd(path: Path, complete: bool) -> str:
     """A recording's footer (its index) is written when it is closed: a complete run's must be
     there; a killed run's recording must read without it (as the viewer reads a stream)."""
-    err = _rerun_verify(path, footers=True)
+    err = rerun_verify(path, footers=True)
     if not err:
         return ""
-    if complete or _rerun_verify(path, footers=False):
+    if complete or rerun_verify(path, footers=False):
         raise ValueError(f"rerun rrd verify: {err}")
     return "no footer: never closed, read as a stream"
 

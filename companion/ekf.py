@@ -1080,6 +1080,17 @@ def _tilt_jacobian(f, yaw: float) -> np.ndarray:
     return J
 
 
+def warm_up() -> None:
+    """Compile the propagation kernel, or load it from numba's disk cache, with a throwaway filter
+    aligned at rest and stepped once. The first time on a machine it takes about 1.5 s; a
+    companion in real time calls it before it says it is ready, so that the wait is not inside
+    its first IMU sample while the vehicle's clock runs on (its first vision fix came after the
+    pilot's arm, which the FCU refused)."""
+    f = VisualInertialEkf(EkfConfig())
+    f.initialise(0, (0.0, 0.0, -9.81))
+    f.propagate(5_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, -9.81))
+
+
 def _propagate(x, P, u0, u1, dt, Qd, qaux, w_ie):
     """One IMU interval (the compiled kernel): returns the new x and P."""
     xo = np.empty(N_X)

@@ -3,7 +3,10 @@
 It is an ordinary MAVLink peer on a vehicle link. Its clock is the vehicle's
 `time_boot_ms` as telemetry reports it, so it runs on simulation time without
 reading the wall clock. Commands are retransmitted until acknowledged, as
-MAVSDK does (0.5 s, three tries).
+MAVSDK does (0.5 s, three tries). An arm the vehicle refuses (its pre-arm checks
+not passed yet: a companion still starting, no position fix) is tried again
+every 0.5 s for up to ARM_WAIT_S, as a pilot waits for the checks before
+arming; the steps after it follow once it is armed.
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ log = logging.getLogger(__name__)
 
 RETRY_S = 0.5
 TRIES = 3
+ARM_WAIT_S = 30.0          # a refused arm is tried again for this long (simulation time)
 
 
 @dataclass
@@ -29,6 +33,8 @@ class _Pending:
     command: int
     sent_s: float
     tries: int
+    first_s: float             # when the step was first sent
+    refusals: int = 0
 
 
 class ScriptedPilot:
@@ -53,10 +59,7 @@ class ScriptedPilot:
             if hasattr(msg, "time_boot_ms"):
                 self.t_s = max(self.t_s, msg.time_boot_ms * 1e-3)
             if kind == "COMMAND_ACK" and self._pending and msg.command == self._pending.command:
-                self.results.append((self.t_s, self._pending.step.command, msg.result))
-                if msg.result != mavlink.MAV_RESULT_ACCEPTED:
-                    log.warning("vehicle %d refused %s (result %d)", self.target, self._pending.step.command, msg.result)
-                self._pending = None
+                self._on_ack(self._pending, msg.result)
             elif kind == "STATUSTEXT":
                 self.statustext.append((self.t_s, msg.text))
             if self.on_message is not None:
@@ -73,6 +76,23 @@ class ScriptedPilot:
             self._send(self.plan[self._next], confirmation=0)
             self._next += 1
 
+    def _on_ack(self, p: _Pending, result: int) -> None:
+        refused = result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS)
+        if refused and p.step.command == "arm" and self.t_s - p.first_s < ARM_WAIT_S:
+            if p.refusals == 0:
+                log.info("vehicle %d refused arm (result %d): trying again every %.1f s for up to %.0f s",
+                         self.target, result, RETRY_S, ARM_WAIT_S)
+            p.refusals += 1
+            p.sent_s, p.tries = self.t_s, 0          # a new command after RETRY_S, not a retransmission
+            return
+        self.results.append((self.t_s, p.step.command, result))
+        if refused:
+            extra = f" after {p.refusals + 1} tries over {self.t_s - p.first_s:.1f} s" if p.refusals else ""
+            log.warning("vehicle %d refused %s (result %d)%s", self.target, p.step.command, result, extra)
+        elif p.refusals:
+            log.info("vehicle %d armed at t = %.1f s after %d refusals", self.target, self.t_s, p.refusals)
+        self._pending = None
+
     @property
     def done(self) -> bool:
         return self._next >= len(self.plan) and self._pending is None
@@ -88,5 +108,8 @@ class ScriptedPilot:
         else:
             cmd, params = mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, nan, nan, nan, nan)
         self.ep.send(m.command_long_encode(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, cmd, confirmation, *params))
-        tries = 1 if self._pending is None else self._pending.tries + 1
-        self._pending = _Pending(step, cmd, self.t_s, tries)
+        p = self._pending
+        if p is None:
+            self._pending = _Pending(step, cmd, self.t_s, 1, first_s=self.t_s)
+        else:
+            p.sent_s, p.tries = self.t_s, p.tries + 1

@@ -203,6 +203,8 @@ def run(args, should_stop=lambda: False) -> dict:
         node = OffboardControlNode(control_ep, sysid, controller, plan, thrust_max_total_n=af.thrust_max_total_n,
                                    n_rotors=len(af.rotors),
                                    cfg=OffboardConfig(rate_hz=rate_hz, start_after_s=VISION_START_AFTER_S))
+        from companion.ekf import warm_up
+        warm_up()                                         # compile now, not inside the first IMU sample
         print(f"companion: ready: vision node and {opts.controller} controller on {fcu_url}, frames on {args.frames}",
               flush=True)
         try:

@@ -10,6 +10,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from autopilot import llp_kernels as LK
+
 
 @dataclass(frozen=True)
 class AttitudeControlGains:
@@ -27,42 +31,37 @@ class AttitudeControlGains:
 
 
 class AttitudeController:
+    """State (integrator, last rate, rate setpoint) in one float64 array for the compiled loops
+    (autopilot/llp_kernels.py), which the FCU's fused LLP tick passes too."""
+
     def __init__(self, inertia_kgm2: tuple[float, float, float], gains: AttitudeControlGains = AttitudeControlGains()):
-        self.J = inertia_kgm2
+        self.J = tuple(float(j) for j in inertia_kgm2)
+        self.s = np.zeros(LK.AC_SIZE)
         self.g = gains
-        self._i = [0.0, 0.0, 0.0]
-        self._prev_rate = (0.0, 0.0, 0.0)
-        self.rate_sp_rps = (0.0, 0.0, 0.0)
+
+    @property
+    def g(self) -> AttitudeControlGains:
+        return self._g
+
+    @g.setter
+    def g(self, g: AttitudeControlGains) -> None:
+        self._g = g
+        self.gv = np.array([g.kp_roll_pitch, g.kp_yaw, g.rate_max_rp_rps, g.rate_max_yaw_rps, g.kp_rate_rp,
+                            g.ki_rate_rp, g.kd_rate_rp, g.kp_rate_yaw, g.ki_rate_yaw, g.i_limit_rad_s2, *self.J],
+                           dtype=float)
+
+    @property
+    def rate_sp_rps(self) -> tuple[float, float, float]:
+        return tuple(self.s[LK.AC_RATE_SP:LK.AC_RATE_SP + 3].tolist())
 
     def reset(self) -> None:
-        self._i = [0.0, 0.0, 0.0]
+        self.s[LK.AC_I:LK.AC_I + 3] = 0.0
 
     def attitude_to_rate(self, q, q_sp) -> tuple[float, float, float]:
-        """Body-rate setpoint from the error rotation q^-1 * q_sp."""
-        w, x, y, z = q
-        sw, sx, sy, sz = q_sp
-        ew = w * sw + x * sx + y * sy + z * sz
-        ex = w * sx - x * sw - y * sz + z * sy
-        ey = w * sy + x * sz - y * sw - z * sx
-        ez = w * sz - x * sy + y * sx - z * sw
-        s = 2.0 if ew >= 0 else -2.0       # shortest way round
-        g = self.g
-        rp = g.rate_max_rp_rps
-        return (max(-rp, min(rp, s * ex * g.kp_roll_pitch)),
-                max(-rp, min(rp, s * ey * g.kp_roll_pitch)),
-                max(-g.rate_max_yaw_rps, min(g.rate_max_yaw_rps, s * ez * g.kp_yaw)))
+        """Body-rate setpoint from the error rotation q^-1 * q_sp (shortest way round, limited)."""
+        return LK.attitude_to_rate(self.gv, *(float(v) for v in q), *(float(v) for v in q_sp))
 
     def rate_to_torque(self, rate_sp, omega, dt_s: float, integrate: bool = True) -> tuple[float, float, float]:
-        g = self.g
-        self.rate_sp_rps = rate_sp
-        out = []
-        for i in range(3):
-            kp, ki, kd = (g.kp_rate_rp, g.ki_rate_rp, g.kd_rate_rp) if i < 2 else (g.kp_rate_yaw, g.ki_rate_yaw, 0.0)
-            err = rate_sp[i] - omega[i]
-            if integrate:
-                self._i[i] = max(-g.i_limit_rad_s2, min(g.i_limit_rad_s2, self._i[i] + ki * err * dt_s))
-            d = -(omega[i] - self._prev_rate[i]) / dt_s if dt_s > 0 else 0.0
-            alpha = kp * err + self._i[i] + kd * d
-            out.append(alpha * self.J[i])
-        self._prev_rate = tuple(omega)
-        return out[0], out[1], out[2]
+        """PID on the body rates (angular acceleration), times the inertia: N m."""
+        return LK.rate_to_torque(self.s, self.gv, *(float(v) for v in rate_sp), *(float(v) for v in omega),
+                                 float(dt_s), bool(integrate))

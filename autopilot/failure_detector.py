@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from airframes.spec import Airframe
+from autopilot import llp_kernels as LK
 from autopilot.mixer import effectiveness_matrix
 
 
@@ -40,6 +41,9 @@ class DetectorConfig:
 
 
 class RotorFailureDetector:
+    """State in one float64 array (autopilot.llp_kernels' FD_* layout) for the compiled update,
+    which the FCU's fused LLP tick passes too."""
+
     def __init__(self, airframe: Airframe, cfg: DetectorConfig = DetectorConfig()):
         self.cfg = cfg
         self.B = effectiveness_matrix(airframe)
@@ -51,82 +55,61 @@ class RotorFailureDetector:
         self.arm_m = float(np.mean([r.arm_m for r in airframe.rotors]))
         # rotor signatures in [Mx / arm, My / arm, T] (yaw is too weak to identify a rotor)
         sig = np.vstack([self.B[0] / self.arm_m, self.B[1] / self.arm_m, self.B[3]])
-        self._sig_cols = [tuple(col) for col in sig.T.tolist()]
-        self._sig_norm2_l = np.sum(sig * sig, axis=0).tolist()
+        self.sig = np.ascontiguousarray(sig.T)                 # one row a rotor
+        self.sig_n2 = np.ascontiguousarray(np.sum(sig * sig, axis=0), dtype=float)
+        self.c = np.array([cfg.observer_gain, cfg.loss_fraction, cfg.min_loss_n, cfg.fit_min, cfg.trigger_s,
+                           *self.J, self.mass_kg, self.f_max_n, self.tau_s, self.arm_m], dtype=float)
+        self.s = np.zeros(LK.FD_W + 3 * self.n)
         self.reset()
 
     def reset(self) -> None:
-        self.w_exp = [0.0] * self.n              # expected normalised rotor speeds
-        self._int = None
-        self._p0 = None
-        self._rm = [0.0, 0.0, 0.0]               # the moment residual, N m
-        self.r_thrust_n = 0.0
-        self._held_s = 0.0
-        self._candidate = -1
-        self.failed: int | None = None
-        self.loss_n = [0.0] * self.n
-        self.fit = [0.0] * self.n
-        self.peak_ratio = 0.0                    # largest (loss / threshold) seen with a good fit
+        s = self.s
+        s[:] = 0.0
+        s[LK.FD_CAND] = -1.0
+        s[LK.FD_FAILED] = -1.0                 # none
+
+    @property
+    def failed(self) -> int | None:
+        f = int(self.s[LK.FD_FAILED])
+        return None if f < 0 else f
+
+    @property
+    def w_exp(self) -> list[float]:
+        """The expected normalised rotor speeds (the motor model on the commands)."""
+        return self.s[LK.FD_W:LK.FD_W + self.n].tolist()
+
+    @property
+    def loss_n(self) -> list[float]:
+        """The thrust each rotor would have lost, N."""
+        return self.s[LK.FD_W + self.n:LK.FD_W + 2 * self.n].tolist()
+
+    @property
+    def fit(self) -> list[float]:
+        """cos^2 between the residual and each rotor's signature."""
+        return self.s[LK.FD_W + 2 * self.n:LK.FD_W + 3 * self.n].tolist()
+
+    @property
+    def r_thrust_n(self) -> float:
+        return float(self.s[LK.FD_RT])
+
+    @property
+    def peak_ratio(self) -> float:
+        """The largest (loss / threshold) seen with a good fit."""
+        return float(self.s[LK.FD_PEAK])
 
     @property
     def r_moment_nm(self) -> np.ndarray:
-        return np.array(self._rm)
+        """The moment residual, N m."""
+        return self.s[LK.FD_RM:LK.FD_RM + 3].copy()
 
     def prime(self, commands) -> None:
         """Set the motor model to steady state at these commands (e.g. when it is switched on in flight)."""
-        self.w_exp = [float(u) for u in commands]
+        self.s[LK.FD_W:LK.FD_W + self.n] = [float(u) for u in commands]
 
     def update(self, omega_frd_rps, accel_frd_mps2, commands, dt_s: float) -> int | None:
         """One LLP tick with the commands that were sent for this tick; returns the 0-based index
-        of a rotor newly found failed, else None.
-
-        Plain floats (NumPy's per-call cost on 3- and 6-vectors was most of this tick), with
-        NumPy's element-wise operations in the same order, so the same bits; the product with B
-        stays NumPy's, whose BLAS kernel rounds with a fused multiply-add."""
-        cfg = self.cfg
-        c = dt_s / self.tau_s
-        self.w_exp = w_exp = [w + (float(u) - w) * c for w, u in zip(self.w_exp, commands)]
-        fm = self.f_max_n
-        f_exp = [fm * w * abs(w) for w in w_exp]
-        wrench = (self.B @ np.array(f_exp)).tolist()
+        of a rotor newly found failed, else None (autopilot.llp_kernels.detect)."""
         wx, wy, wz = (float(v) for v in omega_frd_rps)
-        jx, jy, jz = self.J
-        p = (jx * wx, jy * wy, jz * wz)
-        gyro = ((jz - jy) * wy * wz, (jx - jz) * wz * wx, (jy - jx) * wx * wy)   # w x J w
-        if self._int is None:
-            self._int = [0.0, 0.0, 0.0]
-            self._p0 = p
-            self.r_thrust_n = 0.0
-        rm = self._rm
-        self._int = [i + (w - g + r) * dt_s for i, w, g, r in zip(self._int, wrench, gyro, rm)]
-        K = cfg.observer_gain
-        self._rm = rm = [K * (pi - p0 - i) for pi, p0, i in zip(p, self._p0, self._int)]
-        thrust_meas = -self.mass_kg * float(accel_frd_mps2[2])
-        a = min(1.0, cfg.observer_gain * dt_s)
-        self.r_thrust_n += a * ((thrust_meas - wrench[3]) - self.r_thrust_n)
-        if self.failed is not None:
-            return None
-        r0, r1, r2 = rm[0] / self.arm_m, rm[1] / self.arm_m, self.r_thrust_n
-        rr = r0 * r0 + r1 * r1 + r2 * r2
-        proj = [s0 * r0 + s1 * r1 + s2 * r2 for s0, s1, s2 in self._sig_cols]     # b_i . r
-        n2 = self._sig_norm2_l
-        self.loss_n = loss = [-pj / nj for pj, nj in zip(proj, n2)]                # thrust each rotor would have lost
-        self.fit = fit = [pj * pj / (nj * rr) for pj, nj in zip(proj, n2)] if rr > 1e-12 else [0.0] * self.n
-        fit_min = cfg.fit_min
-        # thrust lost only (a positive loss): a push the commands do not explain, such as the
-        # ground's on one leg at touchdown, fits a rotor giving more thrust than it should
-        score = [max(l, 0.0) * (f >= fit_min) for l, f in zip(loss, fit)]
-        i = score.index(max(score))                              # the first largest, as numpy.argmax
-        threshold = max(cfg.min_loss_n, cfg.loss_fraction * abs(f_exp[i]))
-        ratio = max(loss[i], 0.0) / threshold if fit[i] >= fit_min else 0.0
-        self.peak_ratio = max(self.peak_ratio, ratio)
-        if ratio >= 1.0:
-            self._held_s = self._held_s + dt_s if i == self._candidate else dt_s
-            self._candidate = i
-            if self._held_s >= cfg.trigger_s - 1e-9:
-                self.failed = i
-                return i
-        else:
-            self._held_s = 0.0
-            self._candidate = -1
-        return None
+        i = LK.detect(self.s, self.c, self.B, self.sig, self.sig_n2, wx, wy, wz, float(accel_frd_mps2[2]),
+                      np.asarray(commands, dtype=float), float(dt_s))
+        return None if i < 0 else int(i)

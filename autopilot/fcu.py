@@ -17,9 +17,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from pymavlink.dialects.v20 import development as mavlink
 
 from airframes.spec import Airframe
+from autopilot import llp_kernels as LK
 from autopilot.attitude import AttitudeController
 from autopilot.attitude_estimator import AttitudeEstimator
 from autopilot.battery import BatteryModel
@@ -136,6 +138,7 @@ class Fcu:
         self.pos_ctl = PositionController(airframe.mass_kg, airframe.thrust_max_total_n, position_gains_from_params(p))
         self.mixer = Mixer(airframe)
         self.fault = RotorFailureDetector(airframe, DetectorConfig(loss_fraction=p.get("FD_MOT_THR")))
+        LK.warm_up(self.att_est, self.pos_est, self.att_ctl, self.mixer, self.fault)   # compiled now, not in a tick
         self.rotor_failure_t_us: int | None = None       # when the detector declared the failure
         self.detected_rotor: int | None = None           # 0-based, until restart
         self.commander = Commander(commander_config_from_params(p), mission_runner_factory=self._mission_runner,
@@ -174,7 +177,8 @@ class Fcu:
         self._q_sp = (1.0, 0.0, 0.0, 0.0)
         self._rate_sp_override = None
         self._thrust_n = 0.0
-        self.motor_cmd = [0.0] * len(airframe.rotors)
+        self.motor_cmd = np.zeros(len(airframe.rotors))     # normalised, the LLP's last
+        self._thrusts = np.zeros(len(airframe.rotors))      # N, the allocation's
         self._last_sim_wall = time.monotonic()
         self._sim_silent_reported = False
         self._greeted_sim_wall = -math.inf          # when the simulator was last greeted (wall clock)
@@ -357,37 +361,45 @@ class Fcu:
             pe.update_height(self._baro_offset_m - alt_m, self.params.get("EKF2_BARO_NOISE"))
 
     def _llp_tick(self, dt: float) -> None:
+        """One 1 kHz tick: attitude and position estimation, the HLP every few ticks, and in
+        flight the rotor-failure detector, the attitude and rate loops and the allocation. The
+        arithmetic is two compiled calls (autopilot/llp_kernels.py) on the parts' own arrays."""
         self._tick += 1
         est = self.att_est
-        est.update(self._gyro, self._accel, dt)
-        self.pos_est.predict(est.q, self._accel, dt)
+        if not est.initialised:
+            est.initialise(self._accel, est._mag_frd)
+        g, a = self._gyro, self._accel
+        LK.llp_estimate(est.s, est.gv, self.pos_est.s, self.pos_est.hist, g[0], g[1], g[2], a[0], a[1], a[2], dt)
         if self._tick % self._hlp_every_ticks == 0:
             self._hlp_step(dt * self._hlp_every_ticks)
-        n = len(self.motor_cmd)
+        cmd = self.motor_cmd
         c = self.commander
         if not c.armed:
             self.att_ctl.reset()
-            self.motor_cmd = [0.0] * n
+            cmd[:] = 0.0
             return
         if c.landed:
             # armed on the ground: motors at idle, no integration
             self.att_ctl.reset()
-            self.motor_cmd = [math.sqrt(self.mixer.f_min_n / self.mixer.f_max_n)] * n
-            self._thrust_n = self.mixer.f_min_n * n
+            cmd[:] = math.sqrt(self.mixer.f_min_n / self.mixer.f_max_n)
+            self._thrust_n = self.mixer.f_min_n * len(cmd)
             self.fault.reset()
-            self.fault.prime(self.motor_cmd)
+            self.fault.prime(cmd)
             return
-        if self.params.get("FD_MOT_EN"):
-            failed = self.fault.update(est.omega_frd_rps, self._accel, self.motor_cmd, dt)
-            if failed is not None:
-                self._on_rotor_failure(failed)
-        if self._rate_sp_override is not None:
-            rate_sp = self._rate_sp_override
-        else:
-            rate_sp = self.att_ctl.attitude_to_rate(est.q, self._q_sp)
-        mx, my, mz = self.att_ctl.rate_to_torque(rate_sp, est.omega_frd_rps, dt)
-        alloc = self.mixer.allocate(mx, my, mz, self._thrust_n)
-        self.motor_cmd = list(alloc.commands)
+        fd, ac, mx = self.fault, self.att_ctl, self.mixer
+        o = self._rate_sp_override
+        override = o is not None
+        o0, o1, o2 = o if override else (0.0, 0.0, 0.0)
+        sw, sx, sy, sz = self._q_sp
+        detect = bool(self.params.get("FD_MOT_EN"))
+        while True:
+            failed = LK.llp_control(est.s, a[2], detect, fd.s, fd.c, fd.B, fd.sig, fd.sig_n2, ac.s, ac.gv, mx.rp,
+                                    mx.v, mx.f_max_n, override, o0, o1, o2, sw, sx, sy, sz, self._thrust_n, dt, cmd,
+                                    self._thrusts)
+            if failed < 0:
+                return
+            self._on_rotor_failure(int(failed))      # the allocation for it, then this tick's commands
+            detect = False
 
     def _hlp_step(self, dt: float) -> None:
         nav = self.nav_inputs()

@@ -13,12 +13,12 @@ pitch. The matrices for each of the six cases are pre-computed.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from airframes.spec import Airframe
+from autopilot import llp_kernels as LK
 
 
 def effectiveness_matrix(airframe: Airframe) -> np.ndarray:
@@ -99,15 +99,10 @@ class Allocation:
         return np.array(self.commands)
 
 
-def _sign(x: float) -> float:
-    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)     # numpy.sign's
-
-
 class Mixer:
-    """The allocation at 1 kHz in plain floats over six rotors: NumPy's per-call cost on
-    6-vectors was most of the LLP's time. The operations are NumPy's element-wise ones in the
-    same order (the same bits); the one matrix product stays NumPy's, whose BLAS kernel rounds
-    with a fused multiply-add that Python's floats cannot repeat."""
+    """The allocation at 1 kHz, compiled (autopilot.llp_kernels.allocate: the plain-float Python
+    it was, operation for operation; the one matrix product NumPy's BLAS call, as before). The
+    current case's rows (thr, yaw, lo, hi) are one array, `v`, which the FCU's fused tick passes."""
 
     def __init__(self, airframe: Airframe, idle_fraction: float = 0.03):
         self.f_max_n = airframe.motor.thrust_max_n
@@ -129,54 +124,12 @@ class Mixer:
     def set_failed_rotor(self, index0: int | None) -> None:
         """Switch to the pre-computed allocation for a failed rotor (None: all healthy)."""
         self.m = m = self.nominal if index0 is None else self.failure_cases[index0]
-        self._lists = (m.thr.tolist(), m.yaw.tolist(), m.lo.tolist(), m.hi.tolist())
+        self.v = np.ascontiguousarray(np.vstack([m.thr, m.yaw, m.lo, m.hi]), dtype=float)
+        self.rp = np.ascontiguousarray(m.rp)      # BLAS gives the same bits as on the view, without a copy a call
 
     def allocate(self, mx_nm: float, my_nm: float, mz_nm: float, thrust_n: float) -> Allocation:
-        thr, yaw, lo, hi = self._lists
-        base = [d * thrust_n for d in thr]
-        f_rp = (self.m.rp @ np.array([mx_nm, my_nm])).tolist()
-        want = [b + r for b, r in zip(base, f_rp)]
-        f = _fit_collective(want, thr, lo, hi)
-        # the collective had to move: numpy.allclose's test (|a - b| <= 1e-8 + 1e-5 |b|); unmoved means close
-        saturated = f is not want and not all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(f, want))
-        if any(x < l - 1e-9 or x > h + 1e-9 for x, l, h in zip(f, lo, hi)):
-            # roll/pitch cannot be had in full at any collective: the largest share that can (bisection)
-            saturated = True
-            k_lo, k_hi = 0.0, 1.0
-            f = _fit_collective(base, thr, lo, hi)
-            for _ in range(10):
-                k = 0.5 * (k_lo + k_hi)
-                trial = _fit_collective([b + k * r for b, r in zip(base, f_rp)], thr, lo, hi)
-                if all(x >= l - 1e-9 and x <= h + 1e-9 for x, l, h in zip(trial, lo, hi)):
-                    k_lo, f = k, trial
-                else:
-                    k_hi = k
-            f = [min(max(x, l), h) for x, l, h in zip(f, lo, hi)]
-        # yaw: add as much as fits
-        fy = [d * mz_nm for d in yaw]
-        k = 1.0
-        for fi, di, l, h in zip(f, fy, lo, hi):
-            if di > 0 and fi + di > h:
-                k = min(k, max(0.0, (h - fi) / di))
-            elif di < 0 and fi + di < l:
-                k = min(k, max(0.0, (l - fi) / di))
-        if k < 1.0:
-            saturated = True
-        f = tuple(min(max(x + k * d, l), h) for x, d, l, h in zip(f, fy, lo, hi))
-        fm = self.f_max_n
-        cmd = tuple(_sign(x) * math.sqrt(abs(x) / fm) for x in f)     # thrust ~ speed^2
-        return Allocation(f, cmd, saturated, k)
-
-
-def _fit_collective(f: list[float], d: list[float], lo: list[float], hi: list[float]) -> list[float]:
-    """Move f along the collective direction d into [lo, hi] as far as possible, by the
-    smallest shift; rotors that d does not move keep their value."""
-    if all(l <= x <= h for x, l, h in zip(f, lo, hi)):
-        return f
-    t_min = max((l - x) / di for x, di, l in zip(f, d, lo) if di > 1e-12)
-    t_max = min((h - x) / di for x, di, h in zip(f, d, hi) if di > 1e-12)
-    if t_min <= t_max:
-        t = min(max(0.0, t_min), t_max)
-    else:
-        t = 0.5 * (t_min + t_max)          # no fit: share the violation between top and bottom
-    return [x + t * di for x, di in zip(f, d)]
+        f = np.empty(self.n)
+        cmd = np.empty(self.n)
+        saturated, k = LK.allocate(self.rp, self.v, self.f_max_n, float(mx_nm), float(my_nm), float(mz_nm),
+                                   float(thrust_n), f, cmd)
+        return Allocation(tuple(f.tolist()), tuple(cmd.tolist()), bool(saturated), float(k))

@@ -1,7 +1,7 @@
 """Position and velocity in local NED: a Kalman filter per axis on [p, v, accel bias].
 
 Propagated at 1 kHz with the IMU's specific force rotated into NED (mean only,
-plain floats); the covariance is propagated over the elapsed interval and the
+compiled: autopilot/llp_kernels.py); the covariance is propagated over the elapsed interval and the
 state corrected when an absolute position arrives (motion capture, external
 vision, GPS) or a velocity (external vision). Three decoupled axes share one
 3 x 3 model.
@@ -22,66 +22,123 @@ from collections import deque
 
 import numpy as np
 
-from common.rotations import rotate_f
+from autopilot import llp_kernels as LK
+from autopilot.llp_kernels import HISTORY_TICKS    # predicted states kept for delayed measurements (0.5 s at 1 kHz)
 
 G = 9.80665
-HISTORY_TICKS = 512          # predicted states kept for delayed measurements (0.5 s at 1 kHz)
 
 
 class PositionEstimator:
+    """The mean, its clocks and the history of predicted states live in float64 arrays
+    (autopilot.llp_kernels' PE_* layout) that the compiled predict works on; `_p`, `_v`, `_b`
+    are views of them."""
+
     def __init__(self, accel_noise_mps2_rthz: float = 0.35, bias_walk_mps3_rthz: float = 0.02):
         self.P = np.tile(np.diag([1e2, 1e2, 0.1]), (3, 1, 1))   # per axis N, E, D over [p, v, b]
         self._q_a = accel_noise_mps2_rthz ** 2
         self._q_b = bias_walk_mps3_rthz ** 2
-        self._since_update_s = 0.0
         self.valid = False
-        self.age_s = math.inf                   # time since the last absolute position
-        self.a_ned_mps2 = (0.0, 0.0, 0.0)
         self.rejected = 0                       # measurement axes refused by a gate
         self.resets = 0                         # the estimate jumped (reset or moved to another frame)
-        # mean state as floats for the 1 kHz path
-        self._p = [0.0, 0.0, 0.0]
-        self._v = [0.0, 0.0, 0.0]
-        self._b = [0.0, 0.0, 0.0]
-        self._dt_s = 0.001
-        self._tick = 0
-        self._history: deque = deque(maxlen=HISTORY_TICKS)   # (p, v) after each predict, newest last
+        self.s = np.zeros(LK.PE_SIZE)
+        self.s[LK.PE_AGE] = math.inf             # time since the last absolute position
+        self.s[LK.PE_DT] = 0.001
+        self._pv = self.s[LK.PE_P:LK.PE_P + 3]
+        self._vv = self.s[LK.PE_V:LK.PE_V + 3]
+        self._bv = self.s[LK.PE_B:LK.PE_B + 3]
+        self.hist = np.zeros((HISTORY_TICKS, 6))                 # (p, v) after each predict, a ring
         self._corrections: deque = deque(maxlen=256)           # (tick, dp, dv) applied after that predict
+
+    # the mean's parts: views of the state array (assigning one writes into it)
+    @property
+    def _p(self) -> np.ndarray:
+        return self._pv
+
+    @_p.setter
+    def _p(self, value) -> None:
+        self._pv[:] = value
+
+    @property
+    def _v(self) -> np.ndarray:
+        return self._vv
+
+    @_v.setter
+    def _v(self, value) -> None:
+        self._vv[:] = value
+
+    @property
+    def _b(self) -> np.ndarray:
+        return self._bv
+
+    @_b.setter
+    def _b(self, value) -> None:
+        self._bv[:] = value
 
     @property
     def p_ned_m(self) -> tuple[float, float, float]:
-        return tuple(self._p)
+        return tuple(self._p.tolist())
 
     @property
     def v_ned_mps(self) -> tuple[float, float, float]:
-        return tuple(self._v)
+        return tuple(self._v.tolist())
+
+    @property
+    def a_ned_mps2(self) -> tuple[float, float, float]:
+        return tuple(self.s[LK.PE_A:LK.PE_A + 3].tolist())
+
+    @property
+    def age_s(self) -> float:
+        return float(self.s[LK.PE_AGE])
+
+    @age_s.setter
+    def age_s(self, value: float) -> None:
+        self.s[LK.PE_AGE] = value
+
+    @property
+    def _since_update_s(self) -> float:
+        return float(self.s[LK.PE_SINCE])
+
+    @_since_update_s.setter
+    def _since_update_s(self, value: float) -> None:
+        self.s[LK.PE_SINCE] = value
+
+    @property
+    def _dt_s(self) -> float:
+        return float(self.s[LK.PE_DT])
+
+    @property
+    def _tick(self) -> int:
+        return int(self.s[LK.PE_TICK])
+
+    def _history_len(self) -> int:
+        return int(self.s[LK.PE_COUNT])
+
+    def _history_at(self, k: int) -> tuple[list, list]:
+        """The k-th newest kept (p, v) (0 = the last predict's)."""
+        row = self.hist[(int(self.s[LK.PE_HEAD]) - 1 - k) % HISTORY_TICKS].tolist()
+        return row[:3], row[3:]
+
+    def _clear_history(self) -> None:
+        self.s[LK.PE_HEAD] = self.s[LK.PE_COUNT] = 0.0
 
     def predict(self, q_wxyz, accel_frd, dt_s: float) -> None:
-        f = rotate_f(q_wxyz, accel_frd)
-        p, v, b = self._p, self._v, self._b
-        a = (f[0] - b[0], f[1] - b[1], f[2] + G - b[2])
-        self.a_ned_mps2 = a
-        for i in range(3):
-            p[i] += v[i] * dt_s + 0.5 * a[i] * dt_s * dt_s
-            v[i] += a[i] * dt_s
-        self._since_update_s += dt_s
-        self.age_s += dt_s
-        self._dt_s = dt_s
-        self._tick += 1
-        self._history.append((tuple(p), tuple(v)))
+        """The mean on the specific force rotated into NED (autopilot.llp_kernels.pos_predict)."""
+        LK.pos_predict(self.s, self.hist, float(q_wxyz[0]), float(q_wxyz[1]), float(q_wxyz[2]), float(q_wxyz[3]),
+                      float(accel_frd[0]), float(accel_frd[1]), float(accel_frd[2]), float(dt_s))
 
     def past(self, delay_s: float) -> tuple[list, list]:
         """The estimate of (p, v) delay_s ago (the oldest kept if further back): the state predicted
         then, moved by the corrections made since (carried back over the interval)."""
-        n = len(self._history)
+        n = self._history_len()
         if n == 0 or delay_s <= 0.0:
-            return list(self._p), list(self._v)
-        k = min(n - 1, int(round(delay_s / self._dt_s)))
+            return self._p.tolist(), self._v.tolist()
+        dt = self._dt_s
+        k = min(n - 1, int(round(delay_s / dt)))
         j = self._tick - k
-        p, v = (list(x) for x in self._history[n - 1 - k])
+        p, v = self._history_at(k)
         for c, dp, dv in self._corrections:
             if c >= j:
-                back = (c - j) * self._dt_s
+                back = (c - j) * dt
                 for i in range(3):
                     p[i] += dp[i] - dv[i] * back
                     v[i] += dv[i]
@@ -100,12 +157,13 @@ class PositionEstimator:
     def reset_position(self, p_meas_ned_m, sigma_m) -> None:
         """Start at a position, at rest (a first fix, or a source whose frame has jumped)."""
         s = _per_axis(sigma_m)
-        self._p = [float(v) for v in p_meas_ned_m]
-        self._v = [0.0, 0.0, 0.0] if not self.valid else list(self._v)
+        self._p[:] = [float(v) for v in p_meas_ned_m]
+        if not self.valid:
+            self._v[:] = 0.0
         for i in range(3):
             self.P[i] = np.diag([s[i] ** 2, self.P[i][1, 1] if self.valid else 0.25, self.P[i][2, 2] if self.valid
                                  else 0.05])
-        self._history.clear()
+        self._clear_history()
         self._corrections.clear()
         self._since_update_s = 0.0
         self.valid = True
@@ -118,11 +176,14 @@ class PositionEstimator:
         accelerometer bias and the kept history, so that delayed measurements in the new frame
         compare with the state of their time. The covariance stays (axes decoupled: the horizontal
         ones are alike)."""
-        self._p = list(change.point(self._p))
-        self._v = list(change.vector(self._v))
-        self._b = list(change.vector(self._b))
-        self._history = deque(((change.point(p), change.vector(v)) for p, v in self._history),
-                              maxlen=HISTORY_TICKS)
+        self._p[:] = change.point(self._p.tolist())
+        self._v[:] = change.vector(self._v.tolist())
+        self._b[:] = change.vector(self._b.tolist())
+        for k in range(self._history_len()):
+            row = (int(self.s[LK.PE_HEAD]) - 1 - k) % HISTORY_TICKS
+            h = self.hist[row].tolist()
+            self.hist[row, :3] = change.point(h[:3])
+            self.hist[row, 3:] = change.vector(h[3:])
         self._corrections = deque(((c, list(change.vector(dp)), list(change.vector(dv)))
                                    for c, dp, dv in self._corrections), maxlen=256)
         self.resets += 1

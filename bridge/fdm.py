@@ -14,10 +14,11 @@ from typing import Sequence
 
 import jsbsim
 import numpy as np
+from numba import njit
 
 from airframes.spec import Airframe
 from common.errors import SflyError
-from common.geodesy import LocalNed, geodetic_to_ecef_rad, ned_from_ecef_rows_rad
+from common.geodesy import WGS84_A_M, WGS84_E2, LocalNed
 
 M_PER_FT = 0.3048
 N_PER_LBF = 4.4482216152605
@@ -106,56 +107,87 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-
-
-def _mat_vec(m: Rows, x) -> tuple[float, float, float]:
-    """m @ x on tuples (unrolled: several times faster than numpy at 3x3)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
-    x0, x1, x2 = x
-    return (m00 * x0 + m01 * x1 + m02 * x2, m10 * x0 + m11 * x1 + m12 * x2, m20 * x0 + m21 * x1 + m22 * x2)
-
-
-def _mat_mul(a: Rows, b: Rows) -> Rows:
-    """a @ b on nested tuples."""
-    b0, b1, b2 = b
-    bt = ((b0[0], b1[0], b2[0]), (b0[1], b1[1], b2[1]), (b0[2], b1[2], b2[2]))
-    return _mat_vec(bt, a[0]), _mat_vec(bt, a[1]), _mat_vec(bt, a[2])
-
-
-def _mat_mul_t(a: Rows, b: Rows) -> Rows:
-    """a @ b.T on nested tuples."""
-    return _mat_vec(b, a[0]), _mat_vec(b, a[1]), _mat_vec(b, a[2])
-
-
-def _quat_from_rows(c: Rows) -> tuple[float, float, float, float]:
-    """Hamilton quaternion (w >= 0) of a rotation matrix (Shepperd's method)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = c
-    tr = m00 + m11 + m22
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
-    elif m00 > m11 and m00 > m22:
-        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
-    elif m11 > m22:
-        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
-    k = (1.0 if w >= 0.0 else -1.0) / math.sqrt(w * w + x * x + y * y + z * z)
-    return w * k, x * k, y * k, z * k
-
-
-def _dcm_rows_from_euler(phi: float, theta: float, psi: float) -> Rows:
-    """Body -> NED rotation for ZYX (yaw, pitch, roll) Euler angles."""
+@njit(cache=True)
+def _state_kernel(vals, n_state, n_rotor_vals, p0, c_ne, k, buf):  # pragma: no cover - compiled
+    """FlightDynamics.state's arithmetic on the property values `vals` (the state's, then the
+    rotors', then the contacts' weight-on-wheels) into `buf`; returns whether a contact touches.
+    Operation for operation the plain-float Python it was (geodetic_to_ecef_rad,
+    ned_from_ecef_rows_rad, _mat_vec / _mat_mul / _mat_mul_t, _dcm_rows_from_euler,
+    _quat_from_rows): the same bits."""
+    lat, lon = vals[1], vals[2]
+    alt = vals[3] * M_PER_FT
+    vn, ve, vd = vals[4], vals[5], vals[6]
+    phi, theta, psi = vals[7], vals[8], vals[9]
+    p, q, r = vals[13], vals[14], vals[15]
+    u, v, w = vals[16], vals[17], vals[18]
+    udot, vdot, wdot = vals[19], vals[20], vals[21]
+    # geodetic -> ECEF -> world NED
+    s, c = math.sin(lat), math.cos(lat)
+    n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * s * s)
+    rr = (n + alt) * c
+    d0 = rr * math.cos(lon) - p0[0]
+    d1 = rr * math.sin(lon) - p0[1]
+    d2 = (n * (1.0 - WGS84_E2) + alt) * s - p0[2]
+    for i in range(3):
+        buf[i] = c_ne[i, 0] * d0 + c_ne[i, 1] * d1 + c_ne[i, 2] * d2
+    # local NED at the vehicle -> world NED (c_n0_n = c_ne @ N.T), then body -> world NED
+    sl, cl = math.sin(lat), math.cos(lat)
+    so, co = math.sin(lon), math.cos(lon)
+    N = np.empty((3, 3))
+    N[0, 0], N[0, 1], N[0, 2] = -sl * co, -sl * so, cl
+    N[1, 0], N[1, 1], N[1, 2] = -so, co, 0.0
+    N[2, 0], N[2, 1], N[2, 2] = -cl * co, -cl * so, -sl
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = N[j, 0] * c_ne[i, 0] + N[j, 1] * c_ne[i, 1] + N[j, 2] * c_ne[i, 2]
     sf, cf = math.sin(phi), math.cos(phi)
     st, ct = math.sin(theta), math.cos(theta)
     sp, cp = math.sin(psi), math.cos(psi)
-    return ((ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp),
-            (ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp),
-            (-st, sf * ct, cf * ct))
+    D = np.empty((3, 3))
+    D[0, 0], D[0, 1], D[0, 2] = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+    D[1, 0], D[1, 1], D[1, 2] = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+    D[2, 0], D[2, 1], D[2, 2] = -st, sf * ct, cf * ct
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = D[0, j] * A[i, 0] + D[1, j] * A[i, 1] + D[2, j] * A[i, 2]
+    x0, x1, x2 = vn * M_PER_FT, ve * M_PER_FT, vd * M_PER_FT
+    for i in range(3):
+        buf[3 + i] = A[i, 0] * x0 + A[i, 1] * x1 + A[i, 2] * x2
+    # the quaternion of C (Shepperd's method, w >= 0)
+    m00, m01, m02 = C[0, 0], C[0, 1], C[0, 2]
+    m10, m11, m12 = C[1, 0], C[1, 1], C[1, 2]
+    m20, m21, m22 = C[2, 0], C[2, 1], C[2, 2]
+    tr = m00 + m11 + m22
+    if tr > 0.0:
+        sq = 2.0 * math.sqrt(1.0 + tr)
+        qw, qx, qy, qz = 0.25 * sq, (m21 - m12) / sq, (m02 - m20) / sq, (m10 - m01) / sq
+    elif m00 > m11 and m00 > m22:
+        sq = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        qw, qx, qy, qz = (m21 - m12) / sq, 0.25 * sq, (m01 + m10) / sq, (m02 + m20) / sq
+    elif m11 > m22:
+        sq = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        qw, qx, qy, qz = (m02 - m20) / sq, (m01 + m10) / sq, 0.25 * sq, (m12 + m21) / sq
+    else:
+        sq = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        qw, qx, qy, qz = (m10 - m01) / sq, (m02 + m20) / sq, (m12 + m21) / sq, 0.25 * sq
+    kq = (1.0 if qw >= 0.0 else -1.0) / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    buf[6], buf[7], buf[8], buf[9] = qw * kq, qx * kq, qy * kq, qz * kq
+    buf[10], buf[11], buf[12] = vals[10], vals[11], vals[12]
+    buf[13], buf[14], buf[15] = vals[22] * k, vals[23] * k, vals[24] * k
+    # Earth-relative acceleration in body axes: body-frame derivative + omega_b/e x v
+    y0 = (udot + q * w - r * v) * M_PER_FT
+    y1 = (vdot + r * u - p * w) * M_PER_FT
+    y2 = (wdot + p * v - q * u) * M_PER_FT
+    for i in range(3):
+        buf[16 + i] = C[i, 0] * y0 + C[i, 1] * y1 + C[i, 2] * y2
+    for i in range(n_rotor_vals):
+        buf[19 + i] = vals[n_state + i]
+    for i in range(n_state + n_rotor_vals, vals.shape[0]):
+        if vals[i] > 0.5:
+            return True
+    return False
 
 
 class FlightDynamics:
@@ -205,10 +237,12 @@ class FlightDynamics:
         self._wow_nodes = [node(f"contact/unit[{i}]/WOW") for i in range(n_contacts)]
         self._rotor_nodes = self._speed_nodes + self._thrust_nodes
         self._t_node = self._state_nodes[0]
-        self._p0_ecef = tuple(self.ned.p0_ecef_m.tolist())
-        self._c_n0_e = tuple(tuple(row) for row in self.ned.c_ned_ecef.tolist())
+        self._p0_ecef = np.array(self.ned.p0_ecef_m, dtype=float)
+        self._c_n0_e = np.ascontiguousarray(self.ned.c_ned_ecef, dtype=float)
+        self._all_nodes = self._state_nodes + self._rotor_nodes + self._wow_nodes
         self.mass_kg = node("inertia/mass-slugs").get_double_value() * KG_PER_SLUG
         self._lbf_to_mps2 = N_PER_LBF / self.mass_kg
+        self.state()               # compiles _state_kernel (or loads it from numba's cache) now, not in a tick
 
     def _load(self, xml, logger: _CaptureLogger) -> jsbsim.FGFDMExec:
         folder = str(xml.parent)
@@ -276,29 +310,17 @@ class FlightDynamics:
             run()
 
     def state(self) -> FdmState:
-        """The current state (pure-float math, one numpy buffer: ~10 us)."""
-        (t, lat, lon, h_ft, vn, ve, vd, phi, theta, psi, pi, qi, ri, p, q, r,
-         u, v, w, udot, vdot, wdot, fx, fy, fz) = [n.get_double_value() for n in self._state_nodes]
-        alt = h_ft * M_PER_FT
-        # Position: geodetic -> ECEF -> world NED.
-        ex, ey, ez = geodetic_to_ecef_rad(lat, lon, alt)
-        ox, oy, oz = self._p0_ecef
-        p_ned = _mat_vec(self._c_n0_e, (ex - ox, ey - oy, ez - oz))
-        # Local NED at the vehicle -> world NED, then body -> world NED.
-        c_n0_n = _mat_mul_t(self._c_n0_e, ned_from_ecef_rows_rad(lat, lon))
-        c_n0_b = _mat_mul(c_n0_n, _dcm_rows_from_euler(phi, theta, psi))
-        v_ned = _mat_vec(c_n0_n, (vn * M_PER_FT, ve * M_PER_FT, vd * M_PER_FT))
-        # Earth-relative acceleration in body axes: body-frame derivative + omega_b/e x v.
-        a_ned = _mat_vec(c_n0_b, ((udot + q * w - r * v) * M_PER_FT, (vdot + r * u - p * w) * M_PER_FT,
-                                  (wdot + p * v - q * u) * M_PER_FT))
-        k = self._lbf_to_mps2
-        buf = np.array((*p_ned, *v_ned, *_quat_from_rows(c_n0_b), pi, qi, ri, fx * k, fy * k, fz * k, *a_ned,
-                        *[n.get_double_value() for n in self._rotor_nodes]))
+        """The current state: the properties read, the arithmetic compiled (_state_kernel)."""
+        vals = np.array([n.get_double_value() for n in self._all_nodes])
         nr = self.n_rotors
+        buf = np.empty(19 + 2 * nr)
+        on_ground = _state_kernel(vals, len(self._state_nodes), 2 * nr, self._p0_ecef, self._c_n0_e,
+                                  self._lbf_to_mps2, buf)
+        lat, lon, h_ft = vals[1:4].tolist()
         return FdmState(
-            t_s=t, p_ned_m=buf[0:3], v_ned_mps=buf[3:6], q_wxyz=buf[6:10], omega_frd_rps=buf[10:13],
+            t_s=float(vals[0]), p_ned_m=buf[0:3], v_ned_mps=buf[3:6], q_wxyz=buf[6:10], omega_frd_rps=buf[10:13],
             f_frd_mps2=buf[13:16], a_ned_mps2=buf[16:19],
-            lat_deg=math.degrees(lat), lon_deg=math.degrees(lon), alt_amsl_m=alt,
+            lat_deg=math.degrees(lat), lon_deg=math.degrees(lon), alt_amsl_m=h_ft * M_PER_FT,
             rotor_speed_norm=buf[19:19 + nr], rotor_thrust_n=buf[19 + nr:19 + 2 * nr],
-            on_ground=any(n.get_double_value() > 0.5 for n in self._wow_nodes),
+            on_ground=bool(on_ground),
         )

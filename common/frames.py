@@ -40,7 +40,12 @@ class FrameChange:
         return T
 
     def inverse(self) -> "FrameChange":
-        return FrameChange.of_matrix(np.linalg.inv(self.matrix()))
+        """The change back (computed once: the FCU asks for it at every telemetry message)."""
+        inv = self.__dict__.get("_inverse")
+        if inv is None:
+            inv = FrameChange.of_matrix(np.linalg.inv(self.matrix()))
+            object.__setattr__(self, "_inverse", inv)
+        return inv
 
     def then(self, other: "FrameChange") -> "FrameChange":
         """This change followed by `other`."""

@@ -165,6 +165,15 @@ def team_map(team_recording, other_world, tmp_path_factory):
 SHARED_RECORDINGS = {"team_recording", "other_world", "team_map"}
 
 
+def pytest_configure(config):
+    """The closed loop's numba kernels compiled (or loaded from numba's cache) once, in the
+    controller before the workers start: on a clean clone the first compile takes seconds, and
+    it would otherwise fall inside whichever test or spawned process builds an FCU first."""
+    if not hasattr(config, "workerinput"):
+        from tools.warm import warm_up_kernels
+        warm_up_kernels()
+
+
 def pytest_collection_modifyitems(items):
     """A test that uses the team recording may be the one that makes it: give it the time for that.
     Under pytest-xdist (`-n 2 --dist loadgroup`, the default: pyproject.toml) session fixtures are

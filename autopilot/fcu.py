@@ -51,6 +51,7 @@ from common.mavlink_io import MavEndpoint
 from common.rotations import quat_to_euler, rotate_inv_f
 from common.signing import KeyStore
 
+_HIL_ACTUATOR_CONTROLS = mavlink.MAVLink_hil_actuator_controls_message
 log = logging.getLogger(__name__)
 
 # HIL_SENSOR.fields_updated bits (PX4 simulator_mavlink)
@@ -468,7 +469,7 @@ class Fcu:
             controls[i] = float(u)
         armed = self.armed_sent = self.commander.armed
         mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        self.sim.send(self.sim.mav.hil_actuator_controls_encode(self.t_us, controls, mode, 1))   # flags 1 = lockstep
+        self.sim.send_args(_HIL_ACTUATOR_CONTROLS, self.t_us, controls, mode, 1)   # flags 1 = lockstep
 
     def set_cruise_speed(self, speed_mps: float) -> None:
         self.commander.cfg = dataclasses.replace(self.commander.cfg, cruise_speed_mps=speed_mps)

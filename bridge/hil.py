@@ -50,6 +50,7 @@ from common.config import SensorSwitches
 from common.errors import SflyError
 from common.mavlink_io import MavEndpoint
 
+_HIL_SENSOR = mavlink.MAVLink_hil_sensor_message
 log = logging.getLogger(__name__)
 
 # HIL_SENSOR.fields_updated
@@ -229,14 +230,15 @@ class HilBridge:
             press_hpa, alt_m, temp_c = b.abs_pressure_hpa, b.pressure_alt_m, b.temperature_degc
             bits |= BARO_BITS
         a, w = imu.accel_frd_mps2, imu.gyro_frd_rps
-        msgs.append(m.hil_sensor_encode(t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1], mag[2],
-                                        press_hpa, 0.0, alt_m, temp_c, bits, 0))
+        sensor = (t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1], mag[2], press_hpa, 0.0, alt_m, temp_c,
+                  bits, 0)
         link = self.ep.link
         link.cork()                          # the exchange's messages in one send
         for msg in msgs:
             self.ep.send(msg)
+        self.ep.send_args(_HIL_SENSOR, *sensor)       # (no message object: the bytes of hil_sensor_encode)
         link.uncork()
-        self._pending = msgs[-1:]            # the HIL_SENSOR, re-sent if the answer is slow
+        self._pending = [sensor]             # the HIL_SENSOR, re-sent if the answer is slow
         self.awaiting = True
         self._sent_wall = time.monotonic()
 
@@ -450,8 +452,8 @@ class HilBridge:
             log.error("autopilot not answering on %s: no HIL_ACTUATOR_CONTROLS for %.1f s (sim held at %.3f s)%s",
                       self.ep.link.url, waited, self.t_us * 1e-6, why)
         if now - self._sent_wall >= self.cfg.resend_after_s and self._pending:
-            for msg in self._pending:
-                self.ep.send(msg)
+            for sensor in self._pending:
+                self.ep.send_args(_HIL_SENSOR, *sensor)
             self._sent_wall = now
 
     def run(self, duration_s: float | None, speed: float = 0.0, give_up_after_s: float | None = None,

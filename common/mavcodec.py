@@ -30,7 +30,7 @@ class _Layout:
     """One message type's wire layout: the struct, the fields in wire order (for packing) and
     in declaration order with their positions in the unpacked tuple (for decoding)."""
 
-    __slots__ = ("cls", "msgid", "crc_extra", "unpacker", "size", "wire", "fields", "plain", "base")
+    __slots__ = ("cls", "msgid", "crc_extra", "unpacker", "size", "wire", "wire_args", "fields", "plain", "base")
 
     def __init__(self, cls) -> None:
         self.cls = cls
@@ -52,6 +52,8 @@ class _Layout:
                 raise ValueError("a one-element array")          # pymavlink's own handling is ambiguous
             self.wire.append((name, n if n > 1 else 0))
             k += n
+        # the same, by position among the constructor's arguments (declaration order)
+        self.wire_args = [(cls.fieldnames.index(name), n) for name, n in self.wire]
         # decoding: (name, start, n, is_bytes) in declaration order, as MAVLink.decode assembles them
         self.fields = []
         for i, order in enumerate(cls.orders):
@@ -110,6 +112,16 @@ def _layout_for_id(msgid: int) -> _Layout | None:
         return lay
 
 
+def _frame(mav: mavlink.MAVLink, lay: _Layout, payload: bytes) -> tuple[bytes, bytes, int]:
+    """(frame, trimmed payload, CRC) of a MAVLink 2 frame with mav's sequence number and ids."""
+    payload = payload.rstrip(b"\x00") or payload[:1]        # MAVLink 2 trims trailing zeros, keeps one byte
+    msgid = lay.msgid
+    body = _HEADER.pack(_MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                        msgid & 0xFFFF, msgid >> 16) + payload
+    crc = _crc16(bytes((lay.crc_extra,)), _crc16(body[1:], 0xFFFF))
+    return body + _CRC.pack(crc), payload, crc
+
+
 def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
     """The frame ``mav.send(msg)`` would write (with mav's sequence number and ids), with the
     same side effects on msg (_payload, _header, _msgbuf, _crc); None when pymavlink must do it.
@@ -134,18 +146,37 @@ def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
         payload = lay.unpacker.pack(*values)
     except Exception:
         return None
-    payload = payload.rstrip(b"\x00") or payload[:1]        # MAVLink 2 trims trailing zeros, keeps one byte
-    msgid = lay.msgid
-    header = _HEADER.pack(_MAGIC_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                          msgid & 0xFFFF, msgid >> 16)
-    body = header + payload
-    crc = _crc16(bytes((lay.crc_extra,)), _crc16(body[1:], 0xFFFF))
-    frame = body + _CRC.pack(crc)
+    frame, payload, crc = _frame(mav, lay, payload)
     d["_payload"] = payload
-    d["_header"] = _Header(msgid, 0, 0, len(payload), mav.seq, mav.srcSystem, mav.srcComponent)
+    d["_header"] = _Header(lay.msgid, 0, 0, len(payload), mav.seq, mav.srcSystem, mav.srcComponent)
     d["_msgbuf"] = bytearray(frame)
     d["_crc"] = crc
     return frame
+
+
+def pack_args(mav: mavlink.MAVLink, cls, args) -> bytes | None:
+    """The frame ``mav.send(cls(*args))`` would write, without making the message: for the few
+    messages sent at every HIL exchange. None when pymavlink must do it (as `pack`)."""
+    if mav.signing.sign_outgoing or mav.send_callback is not None:
+        return None
+    lay = _layout(cls)
+    if lay is None:
+        return None
+    values = []
+    try:
+        for i, n in lay.wire_args:
+            v = args[i]
+            if n:
+                part = v[:n]
+                if len(part) != n:
+                    return None
+                values.extend(part)
+            else:
+                values.append(v)
+        payload = lay.unpacker.pack(*values)
+    except Exception:
+        return None
+    return _frame(mav, lay, payload)[0]
 
 
 def crc_ok(frame: bytearray) -> bool:

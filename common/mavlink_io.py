@@ -194,10 +194,26 @@ class MavEndpoint:
             if packet is None:
                 mav.send(msg)
                 return
-            self._write_packet(packet)
-            mav.seq = (mav.seq + 1) % 256
-            mav.total_packets_sent += 1
-            mav.total_bytes_sent += len(packet)
+            self._sent(packet)
+
+    def send_args(self, cls, *args) -> None:
+        """send(cls(*args)), the same bytes, without making the message object when the frame
+        is the plain case (common.mavcodec.pack_args): the messages of every HIL exchange."""
+        with self._tx_lock:
+            mav = self.mav
+            packet = mavcodec.pack_args(mav, cls, args)
+            if packet is None:
+                mav.send(cls(*args))
+                return
+            self._sent(packet)
+
+    def _sent(self, packet: bytes) -> None:
+        """Write a packed frame and count it as MAVLink.send does."""
+        mav = self.mav
+        self._write_packet(packet)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(packet)
 
     def _write_packet(self, packet: bytes) -> None:
         self.link.write(packet)

@@ -137,3 +137,51 @@ def test_endpoint_sequence_counters_and_bytes_unchanged():
     msgs = rx.receive()
     assert [m.time_usec for m in msgs] == list(range(300))
     assert rx.rx_bad_crc == 0
+
+
+def test_pack_args_gives_the_bytes_of_the_message_it_does_not_make():
+    """mavcodec.pack_args (MavEndpoint.send_args, the HIL exchange's messages) against pymavlink
+    packing cls(*args), on every message type of the dialect."""
+    rng = random.Random(11)
+    ref_mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    our_mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    fast = 0
+    for cls in CLASSES:
+        for zero_share in (0.0, 0.5, 1.0):
+            args = [_value(rng, ftype, n, rng.random() < zero_share)
+                    for ftype, n in zip(cls.fieldtypes, _declared_array_lengths(cls))]
+            ref_mav.seq = our_mav.seq = rng.randrange(256)
+            ref = bytes(cls(*args).pack(ref_mav))
+            got = mavcodec.pack_args(our_mav, cls, args)
+            if got is not None:
+                fast += 1
+                assert got == ref, cls.msgname
+            elif cls.msgname in ("HIL_SENSOR", "HIL_ACTUATOR_CONTROLS"):
+                raise AssertionError(f"{cls.msgname}: not packed by pack_args")
+    assert fast >= 0.8 * 3 * len(CLASSES)              # as pack: not the types whose constructors make text
+
+
+def test_send_args_writes_what_send_writes(tmp_path):
+    """Over a real memory link, with a tlog: the same frames, sequence numbers and counters."""
+    from common.tlog import TlogWriter
+    from pymavlink import mavutil
+    got = {}
+    for way in ("send", "send_args"):
+        a, b = memory_pair(way)
+        tlog = TlogWriter(tmp_path / f"{way}.tlog")
+        ep = MavEndpoint(a, sysid=1, compid=1, tlog=tlog, clock_us=lambda: 1_000_000)
+        for k in range(300):
+            args = (k * 1000, [0.001 * k] * 16, 129, 1)
+            if way == "send":
+                ep.send(mavlink.MAVLink_hil_actuator_controls_message(*args))
+            else:
+                ep.send_args(mavlink.MAVLink_hil_actuator_controls_message, *args)
+        tlog.close()
+        got[way] = (b.read(), ep.mav.seq, ep.mav.total_packets_sent, ep.mav.total_bytes_sent, ep.tx_messages)
+        m = mavutil.mavlink_connection(str(tmp_path / f"{way}.tlog"))
+        n = 0
+        while m.recv_match() is not None:
+            n += 1
+        assert n == 300
+    assert got["send"] == got["send_args"]
+    assert (tmp_path / "send.tlog").read_bytes() == (tmp_path / "send_args.tlog").read_bytes()

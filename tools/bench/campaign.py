@@ -4,7 +4,12 @@ overhead of the scheduler and the cell's process against the run itself.
 
     python -m tools.bench.campaign [--cells 8] [--duration 20]
 
-Target (issue 22): 2 workers within 10 % of twice the throughput of one on two cores.
+Target (issue 22): 2 workers within 10 % of twice the throughput of one on two cores. Beside it,
+the machine's own ceiling: the same cells' commands as plain processes (no Dask, no campaign),
+one at a time and two at a time, with the campaign's environment (one BLAS thread a cell). On a
+machine whose two cores do not each keep their one-process speed with both busy (a VM's shared
+caches and memory bandwidth), no scheduler can beat that ratio; the campaign's is then compared
+with it.
 """
 from __future__ import annotations
 
@@ -44,6 +49,29 @@ def run(folder: Path, cells: int, duration_s: float, workers: int) -> dict:
             "overhead_s": statistics.median(c - o for c, o in zip(cell, own))}
 
 
+def bare(folder: Path, cells: int, duration_s: float, parallel: int) -> float:
+    """Cells per minute of the same commands run as plain processes, `parallel` at a time."""
+    import os
+    env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0", OMP_NUM_THREADS="1",
+               OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmds = [[sys.executable, "-m", "tools.cli", "sim", "--vehicles", "1", "--duration", f"{duration_s:g}",
+             "--seed", str(seed), "--out", str(folder / f"bare{parallel}" / str(seed)), "--state-root", "none"]
+            for seed in range(1, cells + 1)]
+    running: list[subprocess.Popen] = []
+    t0 = time.monotonic()
+    while cmds or running:
+        while cmds and len(running) < parallel:
+            running.append(subprocess.Popen(cmds.pop(0), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.DEVNULL))
+        for p in list(running):
+            if p.poll() is not None:
+                if p.returncode != 0:
+                    raise SystemExit(f"a bare cell failed ({p.returncode}): {' '.join(p.args)}")
+                running.remove(p)
+        time.sleep(0.02)
+    return 60.0 * cells / (time.monotonic() - t0)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench.campaign", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cells", type=int, default=8)
@@ -51,6 +79,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="sfly-bench-campaign-") as d:
         res = [run(Path(d), args.cells, args.duration, w) for w in (1, 2)]
+        ceiling = [bare(Path(d), args.cells, args.duration, k) for k in (1, 2)]
     print(f"{args.cells} cells of sfly sim --duration {args.duration:g} (one vehicle, no cameras)")
     print("workers  wall s  cells/min  cells' phase s  cells/min in it  cell median s  its run s  overhead per cell s")
     for r in res:
@@ -63,6 +92,10 @@ def main(argv=None) -> int:
           f"(target at least 1.8x: within 10 % of 2x); "
           f"overhead per cell {res[0]['overhead_s']:.2f} s against its run's {res[0]['run_s']:.2f} s "
           f"(process start-up, imports, the run folder's closing, Dask)")
+    top = ceiling[1] / ceiling[0]
+    print(f"the machine's ceiling, the same commands as plain processes: {ceiling[0]:.2f} cells/min one at a time, "
+          f"{ceiling[1]:.2f} two at a time: {top:.2f}x; the campaign's 2 workers reach {100 * ratio / top:.0f} % of it "
+          f"end to end, {100 * phase / top:.0f} % while the cells run")
     return 0
 
 

@@ -19,6 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
+from common.rotations import rotate_f
+
 G = 9.80665
 HISTORY_TICKS = 512          # the position estimator's predicted states kept for delayed measurements
 
@@ -58,15 +60,13 @@ def pmin(a, b):
     return b if b < a else a
 
 
+_rotate_f = njit(inline="always")(rotate_f)       # common.rotations' own, compiled
+
+
 @njit(inline="always")
 def _rotate(w, x, y, z, vx, vy, vz):
-    """common.rotations.rotate_f: v_world = q * v_body * q^-1."""
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty),
-            vy + w * ty + (z * tx - x * tz),
-            vz + w * tz + (x * ty - y * tx))
+    """v_world = q * v_body * q^-1 (common.rotations.rotate_f)."""
+    return _rotate_f((w, x, y, z), (vx, vy, vz))
 
 
 # ------------------------------------------------------------------ attitude fusion

@@ -132,19 +132,8 @@ def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
     if lay is None:
         return None
     d = msg.__dict__
-    values = []
-    try:
-        for name, n in lay.wire:
-            v = d[name]
-            if n:
-                part = v[:n]
-                if len(part) != n:
-                    return None
-                values.extend(part)
-            else:
-                values.append(v)
-        payload = lay.unpacker.pack(*values)
-    except Exception:
+    payload = _payload(lay, lay.wire, d)
+    if payload is None:
         return None
     frame, payload, crc = _frame(mav, lay, payload)
     d["_payload"] = payload
@@ -162,10 +151,17 @@ def pack_args(mav: mavlink.MAVLink, cls, args) -> bytes | None:
     lay = _layout(cls)
     if lay is None:
         return None
+    payload = _payload(lay, lay.wire_args, args)
+    return None if payload is None else _frame(mav, lay, payload)[0]
+
+
+def _payload(lay: _Layout, wire, source) -> bytes | None:
+    """The untrimmed payload of the fields `source[key]` for (key, n) in `wire` (the wire order;
+    n items of an array, 0 for one value); None if a field does not pack."""
     values = []
     try:
-        for i, n in lay.wire_args:
-            v = args[i]
+        for key, n in wire:
+            v = source[key]
             if n:
                 part = v[:n]
                 if len(part) != n:
@@ -173,10 +169,9 @@ def pack_args(mav: mavlink.MAVLink, cls, args) -> bytes | None:
                 values.extend(part)
             else:
                 values.append(v)
-        payload = lay.unpacker.pack(*values)
+        return lay.unpacker.pack(*values)
     except Exception:
         return None
-    return _frame(mav, lay, payload)[0]
 
 
 def crc_ok(frame: bytearray) -> bool:

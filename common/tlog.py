@@ -50,9 +50,7 @@ class TlogWriter:
                 raise SflyError(f"tlog {self.path} is closed")
             self._file.write(record)
             self.records += 1
-            if self._flushed_us is None:
-                self._flushed_us = t_us
-            elif t_us - self._flushed_us >= FLUSH_US:
+            if self._flushed_us is None or t_us - self._flushed_us >= FLUSH_US:   # the first at once
                 self._file.flush()
                 self._flushed_us = t_us
 

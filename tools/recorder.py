@@ -299,8 +299,10 @@ class RunRecording:
         from common.clock import Every
         self.rr, self._every = rr, Every
         self.rec = rr.RecordingStream(application)
-        self.rec.save(str(path))
+        # logged before the file is opened (the stream keeps it until then): the SDK's first log
+        # takes a quarter of a second, and a run folder with files in it is a run under way
         self.rec.log("world", rr.ViewCoordinates.FRD, static=True)      # local NED: x north, y east, z down
+        self.rec.save(str(path))
         self._frame_due: dict[str, Every] = {}
         self._pose_due: dict[str, Every] = {}
         self.frames = 0

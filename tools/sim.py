@@ -129,6 +129,10 @@ class Simulation:
         self._epoch_us = int(time.time() * 1e6)     # tlog stamps: run start + simulation time
         self.wall_s = 0.0
         self.t_us = 0
+        # the kernels compiled (or loaded) before the run folder appears: a folder with files in it
+        # is a run under way, not one still starting up
+        from tools.warm import warm_up_loop
+        warm_up_loop()
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         from bridge.worldgen import scenario_world

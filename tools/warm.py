@@ -13,7 +13,14 @@ from __future__ import annotations
 import sys
 
 
-def warm_up_kernels() -> None:
+_loop_warm = False
+
+
+def warm_up_loop() -> None:
+    """The LLP's and the flight dynamics' kernels (what every simulation runs); once a process."""
+    global _loop_warm
+    if _loop_warm:
+        return
     import airframes
     from autopilot import llp_kernels
     from autopilot.attitude import AttitudeController
@@ -23,7 +30,6 @@ def warm_up_kernels() -> None:
     from autopilot.position_estimator import PositionEstimator
     from bridge.fdm import FlightDynamics
     from common.config import Origin
-    from companion import ekf
 
     af = airframes.load("firefly", "")
     llp_kernels.warm_up(AttitudeEstimator(), PositionEstimator(),
@@ -31,6 +37,13 @@ def warm_up_kernels() -> None:
                         RotorFailureDetector(af))
     o = Origin()
     FlightDynamics(af, lat0_deg=o.lat_deg, lon0_deg=o.lon_deg, alt0_amsl_m=o.alt_amsl_m)
+    _loop_warm = True
+
+
+def warm_up_kernels() -> None:
+    """The loop's kernels and the companion's EKF step."""
+    from companion import ekf
+    warm_up_loop()
     ekf.warm_up()
 
 

@@ -4,8 +4,8 @@ rate control, allocation and rotor-failure detection on preallocated float64 arr
 Each kernel is the plain-float Python it replaced, operation for operation and in the same order
 (numba neither reorders nor fuses floating-point operations without fastmath, and its min / max
 are written out here with Python's semantics for ties and signed zeros), so the results are the
-same to the bit; the two matrix products stay NumPy's BLAS calls (numba's np.dot calls the same
-gemv with the same layout). The classes (AttitudeEstimator, PositionEstimator,
+same to the bit; the two matrix products, which NumPy gave to BLAS, are written out in the order
+and with the fused multiply-adds of OpenBLAS's kernels (see below). The classes (AttitudeEstimator, PositionEstimator,
 AttitudeController, Mixer, RotorFailureDetector) keep their state in these arrays and call the
 kernels one by one; the FCU calls the fused `llp_estimate` and `llp_control`, two calls a tick
 instead of some forty Python calls.
@@ -17,7 +17,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 from common.rotations import rotate_f
 
@@ -46,6 +48,17 @@ FD_INT, FD_P0, FD_RM, FD_RT, FD_HELD, FD_CAND, FD_FAILED, FD_PEAK, FD_STARTED = 
 FD_W = 15
 # detector constants: observer_gain, loss_fraction, min_loss_n, fit_min, trigger_s, Jx, Jy, Jz, mass,
 #                     f_max, tau, arm
+
+
+@intrinsic
+def fma(typingctx, a, b, c):
+    """a * b + c rounded once (LLVM's llvm.fma: the FMA instruction)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        return builder.call(builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d])), args)
+    return sig, codegen
 
 
 @njit(inline="always")
@@ -191,6 +204,37 @@ def rate_to_torque(s, g, r0, r1, r2, w0, w1, w2, dt_s, integrate):
     return out0, out1, out2
 
 
+# ------------------------------------------------------------------ the two matrix products
+# NumPy hands these to OpenBLAS's gemv, whose kernels round with fused multiply-adds in an order of
+# their own; written out here in that order (found against NumPy and checked on 100,000 and
+# 140,000 random products: tests/test_llp_kernels.py), so the results are NumPy's to the bit and
+# no BLAS (SciPy's, which numba's np.dot links at every process's start) is needed.
+@njit(inline="always")
+def _rows_by_2(A, x0, x1, out):
+    """out = A @ (x0, x1) for A n x 2 (the mixer's roll/pitch allocation; dgemv_t: a dot a row)."""
+    for i in range(A.shape[0]):
+        out[i] = 0.0 + fma(A[i, 0], x0, A[i, 1] * x1)
+
+
+@njit(inline="always")
+def _wrench(B, f, out):
+    """out = B @ f for B 4 x n (the effectiveness matrix, column-major; dgemv_n: columns in blocks
+    of four on two accumulators, then pairs, then one)."""
+    n = f.shape[0]
+    for i in range(B.shape[0]):
+        y = 0.0
+        j = 0
+        while j + 4 <= n:
+            y = y + (fma(B[i, j + 2], f[j + 2], B[i, j] * f[j]) + fma(B[i, j + 3], f[j + 3], B[i, j + 1] * f[j + 1]))
+            j += 4
+        while j + 2 <= n:
+            y = y + (B[i, j] * f[j] + B[i, j + 1] * f[j + 1])
+            j += 2
+        if j < n:
+            y = y + B[i, j] * f[j]
+        out[i] = y
+
+
 # ------------------------------------------------------------------ allocation
 @njit(inline="always")
 def _within(f, lo, hi):
@@ -245,10 +289,8 @@ def allocate(rp, v, f_max, mx, my, mz, thrust_n, f_out, cmd_out):
     base = np.empty(n)
     for i in range(n):
         base[i] = thr[i] * thrust_n
-    m = np.empty(2)
-    m[0] = mx
-    m[1] = my
-    f_rp = np.dot(rp, m)
+    f_rp = np.empty(n)
+    _rows_by_2(rp, mx, my, f_rp)
     want = np.empty(n)
     for i in range(n):
         want[i] = base[i] + f_rp[i]
@@ -320,7 +362,8 @@ def detect(s, c, B, sig, sig_n2, wx, wy, wz, az, commands, dt_s):
         w = w_exp[i] + (commands[i] - w_exp[i]) * cc
         w_exp[i] = w
         f_exp[i] = fm * w * abs(w)
-    wrench = np.dot(B, f_exp)
+    wrench = np.empty(4)
+    _wrench(B, f_exp, wrench)
     jx, jy, jz = c[5], c[6], c[7]
     p0, p1, p2 = jx * wx, jy * wy, jz * wz
     g0 = (jz - jy) * wy * wz

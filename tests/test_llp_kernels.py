@@ -325,3 +325,23 @@ def test_the_fused_tick_is_the_parts_called_one_by_one():
         assert (failed if failed >= 0 else None) == f2
         assert ests[0].q == ests[1].q and pes[0].p_ned_m == pes[1].p_ned_m
         assert cmd.tolist() == cmd_parts and f_out.tolist() == list(alloc.thrusts)
+
+
+def test_the_two_products_are_numpys_blas_to_the_bit():
+    """The allocation's n x 2 product and the detector's 4 x n one, written out with OpenBLAS's
+    order of fused multiply-adds, against NumPy's `@` on the same arrays (every failure case's
+    allocation; magnitudes from millinewtons to a hundred newtons, both signs)."""
+    mixer = Mixer(AF)
+    B = RotorFailureDetector(AF).B
+    rng = np.random.default_rng(12)
+    out4, out6 = np.empty(4), np.empty(6)
+    for _ in range(20000):
+        f = rng.normal(size=6) * rng.choice([0.001, 1.0, 5.0, 100.0])
+        LK._wrench(B, f, out4)
+        assert out4.tolist() == (B @ f).tolist()
+    for case in [mixer.nominal, *mixer.failure_cases]:
+        rp = np.ascontiguousarray(case.rp)
+        for _ in range(3000):
+            x0, x1 = (rng.normal(size=2) * rng.choice([0.001, 0.1, 1.0, 30.0])).tolist()
+            LK._rows_by_2(rp, x0, x1, out6)
+            assert out6.tolist() == (case.rp @ np.array([x0, x1])).tolist()

@@ -1,7 +1,12 @@
 """autopilot/llp_kernels.py: the compiled LLP is the plain-float Python it replaced, to the bit.
 
 The references below are that Python (as it was in autopilot/ before the kernels), run on
-random inputs beside the compiled parts: every output compared with ==, not approximately."""
+random inputs beside the compiled parts: every output compared with ==, not approximately. Its
+two matrix products went to NumPy's OpenBLAS, whose rounding depends on the kernel OpenBLAS picks
+for the CPU; the kernels write them out in the order of the one picked here (Haswell's, on this
+AMD EPYC), so the references use the kernels' products (the same bits on every machine) and
+test_the_two_products_are_numpys_blas_to_the_bit holds them to NumPy's where OpenBLAS runs that
+kernel."""
 from __future__ import annotations
 
 import math
@@ -35,7 +40,9 @@ def ref_fit_collective(f, d, lo, hi):
 def ref_allocate(m, f_max, mx, my, mz, thrust_n):
     thr, yaw, lo, hi = m.thr.tolist(), m.yaw.tolist(), m.lo.tolist(), m.hi.tolist()
     base = [d * thrust_n for d in thr]
-    f_rp = (m.rp @ np.array([mx, my])).tolist()
+    out = np.empty(len(thr))
+    LK._rows_by_2(np.ascontiguousarray(m.rp), mx, my, out)       # NumPy's m.rp @ (mx, my) on a Haswell core
+    f_rp = out.tolist()
     want = [b + r for b, r in zip(base, f_rp)]
     f = ref_fit_collective(want, thr, lo, hi)
     saturated = f is not want and not all(abs(a - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(f, want))
@@ -81,7 +88,9 @@ class RefDetector:
         self.w_exp = w_exp = [w + (float(u) - w) * c for w, u in zip(self.w_exp, commands)]
         fm = d.f_max_n
         f_exp = [fm * w * abs(w) for w in w_exp]
-        wrench = (d.B @ np.array(f_exp)).tolist()
+        out = np.empty(4)
+        LK._wrench(d.B, np.array(f_exp), out)                       # NumPy's d.B @ f_exp on a Haswell core
+        wrench = out.tolist()
         wx, wy, wz = omega
         jx, jy, jz = d.J
         p = (jx * wx, jy * wy, jz * wz)
@@ -327,10 +336,31 @@ def test_the_fused_tick_is_the_parts_called_one_by_one():
         assert cmd.tolist() == cmd_parts and f_out.tolist() == list(alloc.thrusts)
 
 
+def _openblas_core() -> str | None:
+    """The kernel family NumPy's OpenBLAS picked for this CPU (its get_corename), None if unknown."""
+    import ctypes
+    import glob
+    import os
+    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "*openblas*")):
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
+            try:
+                f = getattr(ctypes.CDLL(lib), name)
+            except (OSError, AttributeError):
+                continue
+            f.restype = ctypes.c_char_p
+            return f().decode()
+    return None
+
+
 def test_the_two_products_are_numpys_blas_to_the_bit():
     """The allocation's n x 2 product and the detector's 4 x n one, written out with OpenBLAS's
     order of fused multiply-adds, against NumPy's `@` on the same arrays (every failure case's
-    allocation; magnitudes from millinewtons to a hundred newtons, both signs)."""
+    allocation; magnitudes from millinewtons to a hundred newtons, both signs), where OpenBLAS runs
+    the kernel family whose order they are (elsewhere NumPy's own results differ in the last bits
+    from this machine's, and the kernels' stay the same)."""
+    core = _openblas_core()
+    if core != "Haswell":
+        pytest.skip(f"NumPy's OpenBLAS runs its {core or 'unknown'} kernels here, not Haswell's")
     mixer = Mixer(AF)
     B = RotorFailureDetector(AF).B
     rng = np.random.default_rng(12)

@@ -83,6 +83,12 @@ class AttitudeEstimator:
         self.q = tuple(float(v) for v in euler_to_quat(roll, pitch, yaw))
         self.initialised = True
 
+    def initialise_if_needed(self, accel_frd) -> None:
+        """Before the first update: the gravity-aligned start on this specific force and the last
+        magnetometer reading (the FCU's fused tick calls it too)."""
+        if not self.initialised:
+            self.initialise(accel_frd, self._mag_frd)
+
     def set_magnetometer(self, mag_frd) -> None:
         if mag_frd is None:
             self.s[LK.AE_HAS_MAG] = 0.0
@@ -104,7 +110,6 @@ class AttitudeEstimator:
         magnetometer, or towards a fresh external attitude; for external_hold_s after that stops,
         the gyro alone (the accelerometer cannot tell tilt from acceleration while the position is
         dead-reckoned on the same attitude). Compiled: autopilot.llp_kernels.att_update."""
-        if not self.initialised:
-            self.initialise(accel_frd, self._mag_frd)
+        self.initialise_if_needed(accel_frd)
         LK.att_update(self.s, self.gv, float(gyro_frd[0]), float(gyro_frd[1]), float(gyro_frd[2]),
                      float(accel_frd[0]), float(accel_frd[1]), float(accel_frd[2]), float(dt_s))

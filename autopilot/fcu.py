@@ -367,8 +367,7 @@ class Fcu:
         arithmetic is two compiled calls (autopilot/llp_kernels.py) on the parts' own arrays."""
         self._tick += 1
         est = self.att_est
-        if not est.initialised:
-            est.initialise(self._accel, est._mag_frd)
+        est.initialise_if_needed(self._accel)
         g, a = self._gyro, self._accel
         LK.llp_estimate(est.s, est.gv, self.pos_est.s, self.pos_est.hist, g[0], g[1], g[2], a[0], a[1], a[2], dt)
         if self._tick % self._hlp_every_ticks == 0:

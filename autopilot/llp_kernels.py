@@ -254,16 +254,10 @@ def fit_collective(f, d, lo, hi):
     t_min = 0.0
     t_max = 0.0
     first = True
-    for i in range(n):
+    for i in range(n):                     # over the rotors the collective moves: max and min as Python's
         if d[i] > 1e-12:
-            v = (lo[i] - f[i]) / d[i]
-            t_min = v if first else pmax(t_min, v)
-            first = False
-    first = True
-    for i in range(n):
-        if d[i] > 1e-12:
-            v = (hi[i] - f[i]) / d[i]
-            t_max = v if first else pmin(t_max, v)
+            lo_i, hi_i = (lo[i] - f[i]) / d[i], (hi[i] - f[i]) / d[i]
+            t_min, t_max = (lo_i, hi_i) if first else (pmax(t_min, lo_i), pmin(t_max, hi_i))
             first = False
     if t_min <= t_max:
         t = pmin(pmax(0.0, t_min), t_max)

@@ -183,7 +183,7 @@ def _render_thread_setup() -> None:
     about 20 ms a cam0 frame, the camera budget, without a second core to share with the rest),
     under SCHED_FIFO below the exchange loop's priority when the OS allows it, so that a frame
     is handed over a render's time after its exposure whatever else runs."""
-    from bridge.hil import thread_fifo
+    from common.sched import thread_fifo
     try:
         import numba
         numba.set_num_threads(1)

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 
@@ -49,6 +48,7 @@ from common.clock import Every
 from common.config import SensorSwitches
 from common.errors import SflyError
 from common.mavlink_io import MavEndpoint
+from common.sched import thread_fifo
 
 _HIL_SENSOR = mavlink.MAVLink_hil_sensor_message
 log = logging.getLogger(__name__)
@@ -116,20 +116,6 @@ def check_link_capacity(cfg: BridgeConfig, baud: int | None, airframe: Airframe)
         raise BridgeError(f"HIL rate {cfg.hil_rate_hz} Hz needs {need / 1000:.1f} kB/s but {baud} baud carries "
                           f"{have / 1000:.1f} kB/s{hint}")
 
-
-
-def thread_fifo(priority: int | None) -> bool:
-    """The calling thread under SCHED_FIFO at `priority` (None: back to SCHED_OTHER), as a
-    real-time simulator's pacing and rendering threads should be, when the OS allows it (root or
-    CAP_SYS_NICE). True if the policy was set."""
-    try:
-        if priority is None:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        else:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (AttributeError, PermissionError, OSError):
-        return False
 
 
 class HilBridge:

@@ -4,12 +4,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import time
 from pathlib import Path
 
 from common.errors import SflyError
+from common.sched import VEHICLE_NICE
 
 log = logging.getLogger("sfly")
 
@@ -235,6 +237,10 @@ def cmd_autopilot(args) -> int:
     from common.mavlink_io import MavEndpoint
     from common.tlog import TlogWriter
 
+    from common.sched import process_nice
+    if not process_nice(args.nice):        # first: the threads started later inherit it
+        log.info("autopilot: runs at niceness %d, not %d (raising it needs root or CAP_SYS_NICE)",
+                 os.getpriority(os.PRIO_PROCESS, 0), args.nice)
     sc = _load_scenario(args)
     af = airframes.load(sc.airframe, sc.jsbsim_model)
     sysid = args.instance + 1
@@ -413,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", help="folder for gcs.tlog")
     a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
     a.add_argument("--state-root", help=f"parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
+    a.add_argument("--nice", type=int, default=VEHICLE_NICE, help=f"the process's niceness (default {VEHICLE_NICE}: "
+                   "ahead of ordinary work, as a flight controller on its own board; 0: as any process; below 0 needs "
+                   "root or CAP_SYS_NICE)")
     a.set_defaults(func=cmd_autopilot)
 
     r = sub.add_parser("record", help="fly a survey over the world and write a EuRoC data set")

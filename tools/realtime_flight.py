@@ -47,7 +47,8 @@ def _wait_for(path: Path, text: str, proc, timeout_s: float, what: str) -> None:
 
 
 def run(out: Path, *, trajectory: str = "short", seed: int = 1, duration_s: float | None = None,
-        serial: bool = False, budget_clock: str = "wall", timeout_s: float | None = None) -> dict:
+        serial: bool = False, budget_clock: str = "wall", budget_ms: float = 10.0,
+        timeout_s: float | None = None) -> dict:
     """One flight into `out` (bridge/, companion/, the three logs, scenario.toml); its figures."""
     from tools.companion import vision_scenario_toml
     out = Path(out)
@@ -71,7 +72,7 @@ def run(out: Path, *, trajectory: str = "short", seed: int = 1, duration_s: floa
                         "--hil-rate", "250", "--frames", f"tcpin:127.0.0.1:{frames}", "--out", str(out / "bridge")],
         "companion": py + ["companion", "--scenario", str(scen), "--fcu", f"tcp:127.0.0.1:{comp}",
                            "--frames", f"tcp:127.0.0.1:{frames}", "--trajectory", trajectory,
-                           "--budget-clock", budget_clock, "--duration", str(limit_s), "--out", str(out / "companion")],
+                           "--budget-clock", budget_clock, "--budget-ms", str(budget_ms), "--duration", str(limit_s), "--out", str(out / "companion")],
         "autopilot": py + ["autopilot", "--scenario", str(scen), "--sim", fcu_hil, "--gcs", "none",
                            "--companion", f"tcpin:127.0.0.1:{comp}", "--fly-plan", "--state-root", "none",
                            "--duration", str(limit_s)],

@@ -34,6 +34,7 @@ import tty
 from typing import Sequence
 
 from common.errors import SflyError
+from common.sched import VEHICLE_NICE, process_nice
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +166,9 @@ class VirtualSerialPair:
 
     # ------------------------------------------------------------------ relay
     def _relay(self) -> None:
+        # a wire does not wait for the CPU: this thread ahead of ordinary work when the OS allows
+        # (Linux keeps a niceness per thread: the rest of the process keeps its own)
+        process_nice(VEHICLE_NICE)
         a, b = self._sides
         peer = {a: b, b: a}
         try:
@@ -299,6 +303,7 @@ class TcpSerialRelay:
         self.stop()
 
     def _run(self) -> None:
+        process_nice(VEHICLE_NICE)          # (as the pair's relay)
         conn: socket.socket | None = None
         to_tcp = bytearray()
         to_serial = bytearray()

@@ -17,6 +17,8 @@ from companion.ekf import (E_L, E_PIC, E_TH, E_THIC, E_V, N_E, N_X, EkfConfig, E
 from tools.ekf_data import effective_gyro_bias, fly, imu_samples, run_ekf, vo_poses, vo_truth
 from common.rotations import rot_z
 
+pytestmark = pytest.mark.xdist_group("ekf")  # its module fixtures made once (xdist makes them per worker)
+
 SCALE = 0.5                      # VO units per metre
 SIGMA_P, SIGMA_Q = 0.02, math.radians(0.5)
 DELAY_S = 0.04

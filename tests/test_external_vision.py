@@ -20,6 +20,8 @@ from common.rotations import qexp, qmul
 from companion.fcu_odometry import odometry_message
 from tools.sim import Simulation
 
+pytestmark = pytest.mark.xdist_group("external_vision")  # its module fixtures made once (xdist makes them per worker)
+
 SIGMA_P, SIGMA_Q, SIGMA_V = 0.01, math.radians(0.5), 0.03
 DELAY_US = 40_000
 

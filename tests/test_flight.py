@@ -13,6 +13,8 @@ from conftest import running_sim
 from tools.recorder import read_tum
 from tools.sim import Simulation, hover_stats
 
+pytestmark = pytest.mark.xdist_group("flight")  # its module fixtures made once (xdist makes them per worker)
+
 # default: noise on, motion capture on, arm 1 s, take off to 2 m at 1.5 s, land at 38 s
 NOISY = dataclasses.replace(Scenario(), duration_s=45.0)
 

@@ -19,6 +19,8 @@ from groundstation.place.vocabulary import BowVector, Vocabulary, VocabularyErro
 
 CAM = pinhole_camera()
 
+pytestmark = pytest.mark.xdist_group("place")  # its module fixtures made once (xdist makes them per worker)
+
 
 def _rot_deg(Ra, Rb):
     return math.degrees(math.acos(np.clip((np.trace(Ra @ Rb.T) - 1) / 2, -1, 1)))

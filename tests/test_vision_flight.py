@@ -19,7 +19,8 @@ from companion.vo import VoResult, VoState
 from tools.fly import VISION_TAKEOFF_ALT_M, FlyOptions, run_flight
 from tools.vision_flight import check_path, rounded_rectangle, vision_path
 
-pytestmark = pytest.mark.timeout(900)
+# its module fixture made once (xdist makes it per worker)
+pytestmark = [pytest.mark.timeout(900), pytest.mark.xdist_group("vision_flight")]
 
 UNLIMITED_MS = 1e6                  # the NMPC's step budget: never overrun (no wall-clock dependence)
 STOP_S = 30.0                       # the vision node stops here, in the hold at the end of the path

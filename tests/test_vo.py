@@ -15,7 +15,8 @@ from tools.record import record
 from tools.sequences import SEQUENCES
 from tools.vo import camera_groundtruth, evaluate, run_vo
 
-pytestmark = pytest.mark.timeout(900)         # the fixtures fly and render half a minute each
+pytestmark = [pytest.mark.timeout(900),        # the fixtures fly and render half a minute each
+              pytest.mark.xdist_group("vo")]   # and are made once (xdist makes them per worker)
 
 @pytest.fixture(scope="module")
 def short_flight(tmp_path_factory):

@@ -169,8 +169,9 @@ def test_a_gcs_at_30_percent_loss_gets_its_parameters_mission_and_commands_throu
             t, tries = {}, {}
 
             def attempt(what, fn, n=10, done=None):
-                """An operation as a script would do it: again when MAVSDK's own retries ran out,
-                unless the vehicle shows it done (`done()`: the ACK was what got lost)."""
+                """An operation as a script would do it: again a second later when MAVSDK's own
+                retries ran out or it was busy, unless the vehicle shows it done (`done()`: the ACK
+                was what got lost)."""
                 w0 = time.monotonic()
                 for k in range(1, n + 1):
                     try:
@@ -182,6 +183,7 @@ def test_a_gcs_at_30_percent_loss_gets_its_parameters_mission_and_commands_throu
                             break
                         if k == n:
                             raise
+                        time.sleep(1.0)           # (BUSY: MAVSDK's previous transfer still winding down)
                 t[what], tries[what] = time.monotonic() - w0, k
                 return out
             attempt("param set", lambda: par.set_param_float("MPC_XY_CRUISE", 2.5))

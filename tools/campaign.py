@@ -411,10 +411,28 @@ def run(c: Campaign, out: Path, *, workers: int | None = None, scheduler: str | 
                          f"{f' ({failed} failed)' if failed else ''}, {running} running{left} "
                          f"[{_duration(now - t0)}]")
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        _close(client, cluster)
     return counts
+
+
+def _quiet_dask() -> None:
+    """In a worker and in this process as the campaign ends: the heartbeats and comms that meet
+    a scheduler already closing log ERRORs (a race of Dask's shutdown, likelier on a loaded
+    machine) that say nothing about the cells, whose results are all in by then."""
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
+def _close(client, cluster) -> None:
+    if cluster is not None:             # (a scheduler of the user's: its workers' logging is theirs)
+        try:
+            client.run(_quiet_dask)
+        except Exception:               # noqa: BLE001 (a worker already gone: nothing to quiet)
+            pass
+        if log.getEffectiveLevel() > logging.DEBUG:
+            _quiet_dask()
+    client.close()
+    if cluster is not None:
+        cluster.close()
 
 
 def _duration(s: float) -> str:

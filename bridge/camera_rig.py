@@ -41,6 +41,38 @@ FrameSink = Callable[[Frame], None]
 HISTORY_S = 0.25                 # poses kept: longer than any exposure plus one HIL period
 RENDER_PRIORITY = 5              # worker: SCHED_FIFO priority, below the exchange loop's (bridge.hil)
 MAX_BEHIND = 2                   # worker: frames waiting to be rendered before the oldest is dropped
+RENDER_THREADS_ENV = "SFLY_RENDER_THREADS"   # numba threads a renderer uses (default 1: a vehicle a core)
+
+
+def render_threads() -> int:
+    """The numba threads the calling thread renders with: SFLY_RENDER_THREADS, default 1.
+
+    One, because the camera budget is counted on one core and several vehicles run in processes
+    of their own so that the cores add up: with numba's default (every core) a renderer's
+    OpenMP threads spin between frames. Measured on this 2-core machine, a short vision flight
+    (`sfly fly --nav vision`) took 53.4 s wall and 71 s CPU with two threads, 51.0 s and 52 s
+    with one; a 20 s one-vehicle `sfly record` 31.8 s / 43 s against 32.5 s / 33 s. The frames
+    are the same to the bit whatever the count (tests/test_camera.py)."""
+    import os
+    raw = os.environ.get(RENDER_THREADS_ENV, "").strip()
+    try:
+        n = int(raw) if raw else 1
+    except ValueError:
+        raise SflyError(f"{RENDER_THREADS_ENV}={raw!r}: a whole number of threads") from None
+    if n < 1:
+        raise SflyError(f"{RENDER_THREADS_ENV}={n}: at least 1")
+    return n
+
+
+def use_render_threads() -> None:
+    """The calling thread's numba thread count for rendering (numba's count is per thread),
+    at most what numba started with (NUMBA_NUM_THREADS)."""
+    n = render_threads()
+    try:
+        import numba
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    except Exception:                       # (numba's threading layer may refuse: it renders as it is)
+        pass
 
 
 class CameraRig:
@@ -67,6 +99,7 @@ class CameraRig:
         self._worker: threading.Thread | None = None
         self._stop = False
         self._wall_of = None
+        use_render_threads()                              # (lockstep: the rig renders in this thread)
         warm_up(renderer)                                 # compile now, not inside the first frame
 
     def add_sink(self, sink: FrameSink) -> None:
@@ -179,16 +212,12 @@ class CameraRig:
 
 
 def _render_thread_setup() -> None:
-    """The free-running render thread: one renderer thread (numba's count is per calling thread:
+    """The free-running render thread: its numba threads (`render_threads`, one by default:
     about 20 ms a cam0 frame, the camera budget, without a second core to share with the rest),
     under SCHED_FIFO below the exchange loop's priority when the OS allows it, so that a frame
     is handed over a render's time after its exposure whatever else runs."""
     from common.sched import thread_fifo
-    try:
-        import numba
-        numba.set_num_threads(1)
-    except Exception:                       # (numba's threading layer may refuse: it renders as it is)
-        pass
+    use_render_threads()
     thread_fifo(RENDER_PRIORITY)            # (refused: the bridge has said so once for its exchange loop)
 
 

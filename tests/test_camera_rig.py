@@ -139,3 +139,45 @@ def test_bad_camera_settings_are_one_clear_line(tmp_path, toml, args, message):
     assert r.returncode == 1
     assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_the_rig_renders_on_one_numba_thread_unless_told_otherwise(monkeypatch):
+    """A vehicle a core (the camera budget): the rig sets its thread's numba count to
+    SFLY_RENDER_THREADS, default 1; the frames are the same whatever the count."""
+    import threading
+    import numba
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread on this machine (NUMBA_NUM_THREADS)")
+    got = {}
+
+    def build(name):
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        rig = CameraRig([CAM0], HeightFieldRenderer(flat_world()), seed=1)
+        frames = []
+        rig.add_sink(frames.append)
+        for t_us in range(0, 40_001, 1000):
+            rig.on_state(t_us, euler_to_quat(0.0, 0.0, 0.3), np.array([0.0, 0.0, -3.0]))
+        got[name] = (numba.get_num_threads(), [f.image.tobytes() for f in frames])
+
+    monkeypatch.delenv("SFLY_RENDER_THREADS", raising=False)
+    t = threading.Thread(target=build, args=("default",))         # (numba's count is per thread)
+    t.start()
+    t.join(120)
+    monkeypatch.setenv("SFLY_RENDER_THREADS", "2")
+    t = threading.Thread(target=build, args=("two",))
+    t.start()
+    t.join(120)
+    assert got["default"][0] == 1 and got["two"][0] == 2
+    assert len(got["default"][1]) == 2 and got["default"][1] == got["two"][1]
+
+
+@pytest.mark.parametrize("value", ["many", "0"])
+def test_a_bad_render_thread_count_is_one_line(tmp_path, value):
+    import os
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('world = "firefighter"\nduration_s = 1.0\n')
+    r = subprocess.run(SFLY + ["sim", "--gcs", "none", "--scenario", str(scenario), "--out", str(tmp_path / "o")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, SFLY_RENDER_THREADS=value))
+    assert r.returncode == 1 and "SFLY_RENDER_THREADS" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -92,12 +92,10 @@ def test_the_autopilot_runs_at_the_vehicles_niceness(tmp_path):
                           60, 0.05)
         assert p.poll() is None and os.getpriority(os.PRIO_PROCESS, p.pid) == VEHICLE_NICE
     finally:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.communicate()
+        # (killed, not interrupted: it may not have its SIGINT handler yet, and under xdist a
+        # worker's children start with SIGINT ignored until then)
+        p.kill()
+        p.communicate()
 
 
 @root_only

@@ -52,6 +52,7 @@ from common.rotations import quat_to_euler, rotate_inv_f
 from common.signing import KeyStore
 
 _HIL_ACTUATOR_CONTROLS = mavlink.MAVLink_hil_actuator_controls_message
+_ZERO_CONTROLS = [0.0] * 16                           # HIL_ACTUATOR_CONTROLS.controls beyond the rotors
 log = logging.getLogger(__name__)
 
 # HIL_SENSOR.fields_updated bits (PX4 simulator_mavlink)
@@ -463,9 +464,8 @@ class Fcu:
         return self.att_est.initialised and self.pos_est.valid and self.pos_est.age_s < MOCAP_MAX_AGE_S
 
     def _send_controls(self) -> None:
-        controls = [0.0] * 16
-        for i, u in enumerate(self.motor_cmd):
-            controls[i] = float(u)
+        controls = self.motor_cmd.tolist()            # (Python floats, the same values)
+        controls += _ZERO_CONTROLS[len(controls):]
         armed = self.armed_sent = self.commander.armed
         mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
         self.sim.send_args(_HIL_ACTUATOR_CONTROLS, self.t_us, controls, mode, 1)   # flags 1 = lockstep

@@ -51,6 +51,9 @@ from common.mavlink_io import MavEndpoint
 from common.sched import thread_fifo
 
 _HIL_SENSOR = mavlink.MAVLink_hil_sensor_message
+_HIL_GPS = mavlink.MAVLink_hil_gps_message
+_HIL_STATE_QUATERNION = mavlink.MAVLink_hil_state_quaternion_message
+_ODOMETRY = mavlink.MAVLink_odometry_message
 log = logging.getLogger(__name__)
 
 # HIL_SENSOR.fields_updated
@@ -183,27 +186,26 @@ class HilBridge:
         t = self.t_us
         if self.cameras is not None:
             self.cameras.on_state(t, st.q_wxyz, st.p_ned_m)
-        m = self.ep.mav
-        msgs = []
+        msgs = []                            # (class, constructor arguments): no message objects made
         if self._mocap_due.due(t):
             r = self.mocap.sample(st.p_ned_m, st.q_wxyz)
             nan = float("nan")
-            msgs.append(m.odometry_encode(
+            msgs.append((_ODOMETRY, (
                 t, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
                 r.p_ned_m[0], r.p_ned_m[1], r.p_ned_m[2], list(r.q_wxyz),
                 nan, nan, nan, nan, nan, nan, [nan] * 21, [nan] * 21, 0,
                 mavlink.MAV_ESTIMATOR_TYPE_VISION if self.peer_autopilot == mavlink.MAV_AUTOPILOT_PX4
-                else mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100))
+                else mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100)))
         if self._gps_due.due(t):
             g = self.gps.sample(st.lat_deg, st.lon_deg, st.alt_amsl_m, st.v_ned_mps)
             vn, ve, vd = g.v_ned_mps
-            msgs.append(m.hil_gps_encode(
+            msgs.append((_HIL_GPS, (
                 GPS_EPOCH_US + t, 3, int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),   # deg -> 1e7 deg
                 int(round(g.alt_amsl_m * 1000)), int(g.eph_m * 100), int(g.epv_m * 100),            # m -> mm, m -> cm
                 int(round(math.hypot(vn, ve) * 100)), int(round(vn * 100)), int(round(ve * 100)),   # m/s -> cm/s
-                int(round(vd * 100)), 65535, 12, 0, 0))
+                int(round(vd * 100)), 65535, 12, 0, 0)))
         if self._truth_due.due(t):
-            msgs.append(self._truth_message(st, t))
+            msgs.append((_HIL_STATE_QUATERNION, self._truth_args(st, t)))
         imu = self.last_imu = self.imu.sample(t, st.omega_frd_rps, st.f_frd_mps2)
         bits = ACCEL_BITS | GYRO_BITS
         mag = (0.0, 0.0, 0.0)
@@ -218,28 +220,30 @@ class HilBridge:
         a, w = imu.accel_frd_mps2, imu.gyro_frd_rps
         sensor = (t, a[0], a[1], a[2], w[0], w[1], w[2], mag[0], mag[1], mag[2], press_hpa, 0.0, alt_m, temp_c,
                   bits, 0)
-        link = self.ep.link
+        ep = self.ep
+        link = ep.link
         link.cork()                          # the exchange's messages in one send
-        for msg in msgs:
-            self.ep.send(msg)
-        self.ep.send_args(_HIL_SENSOR, *sensor)       # (no message object: the bytes of hil_sensor_encode)
+        for cls, args in msgs:
+            ep.send_args(cls, *args)
+        ep.send_args(_HIL_SENSOR, *sensor)   # (no message object: the bytes of hil_sensor_encode)
         link.uncork()
         self._pending = [sensor]             # the HIL_SENSOR, re-sent if the answer is slow
         self.awaiting = True
         self._sent_wall = time.monotonic()
 
-    def _truth_message(self, st: FdmState, t: int):
+    @staticmethod
+    def _truth_args(st: FdmState, t: int) -> tuple:
+        """HIL_STATE_QUATERNION's fields (the ground truth PX4 asks for) from the state."""
         v = st.v_ned_mps
         f = st.f_frd_mps2
         q = st.q_wxyz
         w = st.omega_frd_rps
+        speed = np.linalg.norm(v) * 100
         # specific force -> milli-g, m/s -> cm/s, m -> mm
-        return self.ep.mav.hil_state_quaternion_encode(
-            t, [float(x) for x in q], float(w[0]), float(w[1]), float(w[2]),
-            int(round(st.lat_deg * 1e7)), int(round(st.lon_deg * 1e7)), int(round(st.alt_amsl_m * 1000)),
-            _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
-            _u16(np.linalg.norm(v) * 100), _u16(np.linalg.norm(v) * 100),
-            _i16(f[0] / 9.80665 * 1000), _i16(f[1] / 9.80665 * 1000), _i16(f[2] / 9.80665 * 1000))
+        return (t, [float(x) for x in q], float(w[0]), float(w[1]), float(w[2]),
+                int(round(st.lat_deg * 1e7)), int(round(st.lon_deg * 1e7)), int(round(st.alt_amsl_m * 1000)),
+                _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100), _u16(speed), _u16(speed),
+                _i16(f[0] / 9.80665 * 1000), _i16(f[1] / 9.80665 * 1000), _i16(f[2] / 9.80665 * 1000))
 
     def collect(self) -> bool:
         """Read what the autopilot sent; True once this exchange's controls are in."""

@@ -33,6 +33,9 @@ class FdmError(SflyError):
     """The JSBSim model could not be loaded or initialised."""
 
 
+_new = object.__new__
+
+
 @dataclass(frozen=True)
 class FdmState:
     """Vehicle state, all SI. Kinematics are at t_s; f_frd_mps2, a_ned_mps2 and the
@@ -317,10 +320,14 @@ class FlightDynamics:
         on_ground = _state_kernel(vals, len(self._state_nodes), 2 * nr, self._p0_ecef, self._c_n0_e,
                                   self._lbf_to_mps2, buf)
         lat, lon, h_ft = vals[1:4].tolist()
-        return FdmState(
+        # (a frozen dataclass's __init__ sets its 13 fields through object.__setattr__, 2.6 us at
+        # every tick; filling the new instance's __dict__ makes the same object in 1.1 us)
+        st = _new(FdmState)
+        st.__dict__.update(
             t_s=float(vals[0]), p_ned_m=buf[0:3], v_ned_mps=buf[3:6], q_wxyz=buf[6:10], omega_frd_rps=buf[10:13],
             f_frd_mps2=buf[13:16], a_ned_mps2=buf[16:19],
             lat_deg=math.degrees(lat), lon_deg=math.degrees(lon), alt_amsl_m=h_ft * M_PER_FT,
             rotor_speed_norm=buf[19:19 + nr], rotor_thrust_n=buf[19 + nr:19 + 2 * nr],
             on_ground=bool(on_ground),
         )
+        return st

@@ -495,8 +495,8 @@ class HilBridge:
                     time.sleep(delay)
 
 def _i16(v: float) -> int:
-    return int(max(-32768, min(32767, round(v))))
+    return max(-32768, min(32767, round(float(v))))     # (float: NumPy's round is 4x slower, the same ints)
 
 
 def _u16(v: float) -> int:
-    return int(max(0, min(65535, round(v))))
+    return max(0, min(65535, round(float(v))))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from airframes import load
 from bridge.fdm import M_PER_FT, FlightDynamics
@@ -108,3 +109,20 @@ def test_the_compiled_state_is_the_python_one_to_the_bit():
         grounded += ground
         airborne += not ground
     assert grounded > 100 and airborne > 1000
+
+
+def test_the_state_is_a_whole_frozen_fdm_state():
+    """state() fills a new FdmState's fields directly (faster than its __init__): every field
+    there, equal to the one __init__ makes, and still frozen."""
+    import dataclasses
+    af = load("firefly")
+    o = Origin()
+    fdm = FlightDynamics(af, lat0_deg=o.lat_deg, lon0_deg=o.lon_deg, alt0_amsl_m=o.alt_amsl_m, dt_s=0.001)
+    fdm.step()
+    st = fdm.state()
+    names = [f.name for f in dataclasses.fields(st)]
+    assert sorted(vars(st)) == sorted(names)
+    again = dataclasses.replace(st)                                  # through __init__
+    assert all(np.array_equal(getattr(st, k), getattr(again, k)) for k in names)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        st.t_s = 0.0

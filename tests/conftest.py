@@ -132,9 +132,11 @@ def replace_file(path, data: bytes):
 
 @pytest.fixture(scope="session")
 def other_world(tmp_path_factory):
-    """One vehicle over another world (seed 9): its data never overlaps the team's."""
+    """One vehicle over another world (seed 9): its data never overlaps the team's. The first
+    25 s of its short survey (the whole is 44 s): what the checks need is a vehicle's keyframes
+    and stereo pairs from elsewhere, not all of them."""
     out = tmp_path_factory.mktemp("other") / "rec"
-    r = subprocess.run(SFLY + ["record", "--short", "--seed", "9", "--out", str(out)], cwd=ROOT,
+    r = subprocess.run(SFLY + ["record", "--short", "--seed", "9", "--duration", "25", "--out", str(out)], cwd=ROOT,
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     return out

@@ -312,9 +312,13 @@ def test_the_companion_link_cut_in_offboard_flight_trips_the_offboard_loss_fails
     assert st["back"]["cut"] > 0          # the FCU's telemetry cut (the node, seeing it stale, stops sending too)
     offboard = [w for w, _, m in modes if m == "OFFBOARD"]
     assert offboard and offboard[0] < cut_at, "it flew offboard before the cut"
-    switched = next(w for w, _, m in modes if w > cut_at and m != "OFFBOARD")
-    assert 0.9 <= switched - cut_at <= 1.6, switched - cut_at               # COM_OF_LOSS_T = 1 s
-    print(f"\ncompanion link cut at {cut_at} s (wall): {mode} {switched - cut_at:.2f} s later")
+    switched, sim_switched = next((w, s) for w, s, m in modes if w > cut_at and m != "OFFBOARD")
+    # COM_OF_LOSS_T = 1 s of the FCU's (simulation) time: the cut's instant on that clock (a loaded
+    # machine leaves the paced simulation behind the wall clock, and it catches up after)
+    sim_cut = next(s for w, s, _ in modes if w >= cut_at)
+    assert 0.9 <= sim_switched - sim_cut <= 1.6, (sim_switched - sim_cut, switched - cut_at)
+    print(f"\ncompanion link cut at {cut_at} s (wall): {mode} {sim_switched - sim_cut:.2f} s of simulation "
+          f"({switched - cut_at:.2f} s of wall time) later")
     after = [m for w, _, m in modes if w >= switched]
     assert after[0] == mode and "OFFBOARD" not in after, sorted(set(after))      # and it does not go back
     z = v.bridge.state.p_ned_m[2]

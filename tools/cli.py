@@ -42,6 +42,21 @@ class _Stop:
         return self.requested
 
 
+def add_nice_argument(p, like: str) -> None:
+    """--nice for a process that stands for one of the vehicle's own computers (common.sched)."""
+    p.add_argument("--nice", type=int, default=VEHICLE_NICE, help=f"the process's niceness (default {VEHICLE_NICE}: "
+                   f"ahead of ordinary work, {like}; 0: as any process; below 0 needs root or CAP_SYS_NICE)")
+
+
+def apply_nice(niceness: int, level: int, prefix: str = "", consequence: str = "") -> None:
+    """The process at `niceness`, first thing in its main (the threads started later inherit
+    it); refused, one log line at `level` saying so."""
+    from common.sched import process_nice
+    if not process_nice(niceness):
+        log.log(level, "%sruns at niceness %d, not %d (raising it needs root or CAP_SYS_NICE)%s", prefix,
+                os.getpriority(os.PRIO_PROCESS, 0), niceness, consequence)
+
+
 def _setup_logging(verbose: int) -> None:
     level = logging.WARNING - 10 * verbose
     logging.basicConfig(level=max(logging.DEBUG, level), format="%(levelname)s %(name)s: %(message)s")
@@ -237,10 +252,7 @@ def cmd_autopilot(args) -> int:
     from common.mavlink_io import MavEndpoint
     from common.tlog import TlogWriter
 
-    from common.sched import process_nice
-    if not process_nice(args.nice):        # first: the threads started later inherit it
-        log.info("autopilot: runs at niceness %d, not %d (raising it needs root or CAP_SYS_NICE)",
-                 os.getpriority(os.PRIO_PROCESS, 0), args.nice)
+    apply_nice(args.nice, logging.INFO, "autopilot: ")
     sc = _load_scenario(args)
     af = airframes.load(sc.airframe, sc.jsbsim_model)
     sysid = args.instance + 1
@@ -419,9 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", help="folder for gcs.tlog")
     a.add_argument("--fly-plan", action="store_true", help="fly the scenario's plan (arm, take off, land) unattended")
     a.add_argument("--state-root", help=f"parameters and keys (default {DEFAULT_STATE_ROOT}; none = keep nothing)")
-    a.add_argument("--nice", type=int, default=VEHICLE_NICE, help=f"the process's niceness (default {VEHICLE_NICE}: "
-                   "ahead of ordinary work, as a flight controller on its own board; 0: as any process; below 0 needs "
-                   "root or CAP_SYS_NICE)")
+    add_nice_argument(a, "as a flight controller on its own board")
     a.set_defaults(func=cmd_autopilot)
 
     r = sub.add_parser("record", help="fly a survey over the world and write a EuRoC data set")

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -39,7 +38,6 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import SflyError
-from common.sched import VEHICLE_NICE, process_nice
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +46,7 @@ FCU_STOPPED_S = 3.0               # the FCU's messages' time standing still this
 
 
 def register(sub) -> None:
+    from tools.cli import add_nice_argument
     p = sub.add_parser("companion", help="run the companion computer (VO + EKF + NMPC) on its own, in real time, "
                        "on the FCU's companion link and the bridge's frame link")
     p.add_argument("--fcu", help=f"MAVLink link to the FCU (sfly autopilot --companion; default "
@@ -63,9 +62,7 @@ def register(sub) -> None:
     p.add_argument("--budget-clock", choices=("none", "cpu", "wall"), default="wall",
                    help="what the budget is checked against (default wall: the vehicle runs in real time)")
     p.add_argument("--duration", type=float, help="stop at this FCU time, s (default: when it has landed)")
-    p.add_argument("--nice", type=int, default=VEHICLE_NICE, help=f"the process's niceness (default {VEHICLE_NICE}: "
-                   "ahead of ordinary work, as on a computer of its own; 0: as any process; below 0 needs root or "
-                   "CAP_SYS_NICE)")
+    add_nice_argument(p, "as on a computer of its own")
     p.add_argument("--out", required=True, help="folder to write")
     p.set_defaults(func=cmd_companion)
 
@@ -152,10 +149,8 @@ class _SimClock:
 
 
 def cmd_companion(args) -> int:
-    from tools.cli import _Stop
-    if not process_nice(args.nice):        # first: the threads started later inherit it
-        log.warning("runs at niceness %d, not %d (raising it needs root or CAP_SYS_NICE): on a busy machine the "
-                    "VO may fall behind", os.getpriority(os.PRIO_PROCESS, 0), args.nice)
+    from tools.cli import _Stop, apply_nice
+    apply_nice(args.nice, logging.WARNING, "companion: ", ": on a busy machine the VO may fall behind")
     r = run(args, should_stop=_Stop())
     print(summary_line(r))
     return 0

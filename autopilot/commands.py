@@ -89,6 +89,8 @@ class CommandService:
         return True
 
     def service(self, t_us: int) -> None:
+        if not self._recent:               # (at every tick: nothing to forget, no clock read)
+            return
         now = self.clock_s()
         for k in [k for k, v in self._recent.items() if now - v[0] > DUPLICATE_WINDOW_S]:
             del self._recent[k]

@@ -37,6 +37,7 @@ class PositionEstimator:
         self.P = np.tile(np.diag([1e2, 1e2, 0.1]), (3, 1, 1))   # per axis N, E, D over [p, v, b]
         self._q_a = accel_noise_mps2_rthz ** 2
         self._q_b = bias_walk_mps3_rthz ** 2
+        self._fq_key = None                # (dt, q_a, q_b) of the cached transition _F and noise _Q
         self.valid = False
         self.rejected = 0                       # measurement axes refused by a gate
         self.resets = 0                         # the estimate jumped (reset or moved to another frame)
@@ -149,10 +150,15 @@ class PositionEstimator:
         self._since_update_s = 0.0
         if dt <= 0.0:
             return
-        F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
-        Q = np.diag([0.25 * self._q_a * dt ** 3, self._q_a * dt, self._q_b * dt])
-        for i in range(3):
-            self.P[i] = F @ self.P[i] @ F.T + Q
+        key = (dt, self._q_a, self._q_b)
+        if key != self._fq_key:            # (the same dt at every fusion of a source: made once)
+            self._fq_key = key
+            self._F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
+            self._Q = np.diag([0.25 * self._q_a * dt ** 3, self._q_a * dt, self._q_b * dt])
+        F = self._F
+        # the three axes' F P F^T in one stacked product: NumPy's matmul takes each slice to BLAS's
+        # gemm as the per-axis products did, so the same values to the bit
+        self.P[:] = F @ self.P @ F.T + self._Q
 
     def reset_position(self, p_meas_ned_m, sigma_m) -> None:
         """Start at a position, at rest (a first fix, or a source whose frame has jumped)."""
@@ -218,20 +224,26 @@ class PositionEstimator:
         self._propagate_cov()
         fused = 0
         dp, dv = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        # (on Python floats: the same elementwise operations NumPy's division, outer product and
+        # subtraction did on 3-vectors, each rounded once, at a third of the cost)
         for i in axes:
-            P = self.P[i]
+            P = self.P[i].tolist()
             R = sigma[i] ** 2
-            S = P[h, h] + R
+            S = P[h][h] + R
             y = float(z[i]) - x_then[i]
             if not math.isfinite(y) or y * y > gate_sd * gate_sd * S:
                 self.rejected += 1
                 continue
-            K = P[:, h] / S
-            dp[i], dv[i] = K[0] * y, K[1] * y
+            k0, k1, k2 = P[0][h] / S, P[1][h] / S, P[2][h] / S
+            dp[i], dv[i] = k0 * y, k1 * y
             self._p[i] += dp[i]
             self._v[i] += dv[i]
-            self._b[i] += K[2] * y
-            self.P[i] = P - np.outer(K, P[h, :])
+            self._b[i] += k2 * y
+            a, b, c = P[h]
+            P0, P1, P2 = P
+            self.P[i] = ((P0[0] - k0 * a, P0[1] - k0 * b, P0[2] - k0 * c),
+                         (P1[0] - k1 * a, P1[1] - k1 * b, P1[2] - k1 * c),
+                         (P2[0] - k2 * a, P2[1] - k2 * b, P2[2] - k2 * c))
             fused += 1
         if fused:
             self._corrections.append((self._tick, dp, dv))

@@ -34,6 +34,7 @@ class FdmError(SflyError):
 
 
 _new = object.__new__
+_get_double = jsbsim.FGPropertyNode.get_double_value
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,7 @@ class FlightDynamics:
         self._p0_ecef = np.array(self.ned.p0_ecef_m, dtype=float)
         self._c_n0_e = np.ascontiguousarray(self.ned.c_ned_ecef, dtype=float)
         self._all_nodes = self._state_nodes + self._rotor_nodes + self._wow_nodes
+        self._n_all = len(self._all_nodes)
         self.mass_kg = node("inertia/mass-slugs").get_double_value() * KG_PER_SLUG
         self._lbf_to_mps2 = N_PER_LBF / self.mass_kg
         self.state()               # compiles _state_kernel (or loads it from numba's cache) now, not in a tick
@@ -308,13 +310,16 @@ class FlightDynamics:
 
     def step(self, n: int = 1) -> None:
         """Advance n ticks of dt_s."""
+        if n == 1:                 # (every tick: the loop's setting-up cost 1.8 us beside run's 6)
+            self._fdm.run()
+            return
         run = self._fdm.run
         for _ in range(n):
             run()
 
     def state(self) -> FdmState:
         """The current state: the properties read, the arithmetic compiled (_state_kernel)."""
-        vals = np.array([n.get_double_value() for n in self._all_nodes])
+        vals = np.fromiter(map(_get_double, self._all_nodes), float, self._n_all)     # 2.8 us; a list 4.3
         nr = self.n_rotors
         buf = np.empty(19 + 2 * nr)
         on_ground = _state_kernel(vals, len(self._state_nodes), 2 * nr, self._p0_ecef, self._c_n0_e,

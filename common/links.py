@@ -828,7 +828,9 @@ class _Pipe:
     def __init__(self, max_bytes: int) -> None:
         self.buf = bytearray()
         self.max_bytes = max_bytes
-        self.cond = threading.Condition(threading.Lock())
+        self.lock = threading.Lock()
+        self.cond = threading.Condition(self.lock)
+        self.waiters = 0          # threads in wait_readable: only then does a write notify (at every tick)
         self.reader_closed = False
         self.writer_closed = False
         self.notify_r: int | None = None
@@ -884,7 +886,7 @@ class MemoryLink(_LinkBase):
         if not data:
             return
         tx = self._tx
-        with tx.cond:
+        with tx.lock:                      # (the condition's own lock, without its Python-level methods)
             if self._closed or tx.reader_closed:
                 why = "closed" if self._closed else "peer closed"
             elif len(tx.buf) + len(data) > tx.max_bytes:
@@ -892,19 +894,21 @@ class MemoryLink(_LinkBase):
             else:
                 tx.buf += data
                 self.tx_bytes += len(data)
-                tx._signal()
-                tx.cond.notify_all()
+                if tx.notify_w is not None:
+                    tx._signal()
+                if tx.waiters:
+                    tx.cond.notify_all()
                 return
         self._drop(len(data), why)
 
     def read(self) -> bytes:
         rx = self._rx
-        with rx.cond:
+        with rx.lock:
             if not rx.buf:
                 return b""
             data = bytes(rx.buf)
             rx.buf.clear()
-            if not rx.writer_closed:
+            if rx.signalled and not rx.writer_closed:
                 rx._unsignal()
         self.rx_bytes += len(data)
         return data
@@ -913,7 +917,11 @@ class MemoryLink(_LinkBase):
         rx = self._rx
         with rx.cond:
             if not rx.buf and not self._closed:
-                rx.cond.wait_for(lambda: rx.buf or rx.writer_closed or self._closed, max(0.0, timeout_s))
+                rx.waiters += 1
+                try:
+                    rx.cond.wait_for(lambda: rx.buf or rx.writer_closed or self._closed, max(0.0, timeout_s))
+                finally:
+                    rx.waiters -= 1
             return bool(rx.buf)
 
     def fileno(self) -> int | None:

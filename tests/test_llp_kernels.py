@@ -375,3 +375,53 @@ def test_the_two_products_are_numpys_blas_to_the_bit():
             x0, x1 = (rng.normal(size=2) * rng.choice([0.001, 0.1, 1.0, 30.0])).tolist()
             LK._rows_by_2(rp, x0, x1, out6)
             assert out6.tolist() == (case.rp @ np.array([x0, x1])).tolist()
+
+
+def _ref_fusion(P, p, v, b, q_a, q_b, dt, h, z, x_then, sigma, gate_sd):
+    """PositionEstimator's covariance propagation and fusion as they were, on NumPy: per axis
+    F P F^T + Q, K = P[:, h] / S, P - outer(K, P[h, :])."""
+    F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
+    Q = np.diag([0.25 * q_a * dt ** 3, q_a * dt, q_b * dt])
+    for i in range(3):
+        P[i] = F @ P[i] @ F.T + Q
+    for i in range(3):
+        Pi = P[i]
+        S = Pi[h, h] + sigma[i] ** 2
+        y = float(z[i]) - x_then[i]
+        if not math.isfinite(y) or y * y > gate_sd * gate_sd * S:
+            continue
+        K = Pi[:, h] / S
+        p[i] += K[0] * y
+        v[i] += K[1] * y
+        b[i] += K[2] * y
+        P[i] = Pi - np.outer(K, Pi[h, :])
+
+
+def test_the_position_fusion_is_the_numpy_one_to_the_bit():
+    """The covariance's three axes propagated in one stacked product and the gain and update on
+    Python floats: the same values as the NumPy per-axis code, for positions and velocities, gated
+    and not, over a random walk of states and time steps."""
+    rng = np.random.default_rng(21)
+    pe = PositionEstimator()
+    pe.update_position((1.0, 2.0, -3.0), 0.05)
+    P = pe.P.copy()
+    p, v, b = list(pe.p_ned_m), list(pe.v_ned_mps), [0.0, 0.0, 0.0]
+    rejected = 0
+    for k in range(3000):
+        dt = float(rng.choice([0.001, 0.01, 0.02, rng.uniform(0.001, 0.5)]))
+        pe._since_update_s = dt
+        h = int(rng.integers(2))
+        z = (np.array(p if h == 0 else v) + rng.normal(size=3) * rng.choice([0.01, 0.3, 5.0])).tolist()
+        sigma = tuple(rng.uniform(0.005, 1.0, size=3).tolist())
+        gate = float(rng.choice([math.inf, 3.0, 1.0]))
+        x_then = list(p if h == 0 else v)
+        _ref_fusion(P, p, v, b, pe._q_a, pe._q_b, dt, h, z, x_then, sigma, gate)
+        before = pe.rejected
+        if h == 0:
+            pe.update_position(z, sigma, gate_sd=gate)
+        else:
+            pe.update_velocity(z, sigma, gate_sd=gate)
+        rejected += pe.rejected - before
+        assert pe.P.tolist() == P.tolist()
+        assert list(pe.p_ned_m) == p and list(pe.v_ned_mps) == v and pe.s[LK.PE_B:LK.PE_B + 3].tolist() == b
+    assert 100 < rejected < 6000          # the gates were met both ways

@@ -58,17 +58,36 @@ row is its NORTH edge, so rows are flipped into the World's convention (row inde
 increasing northwards). `north0_m`, `east0_m` give the NED position of the centre of the
 image's bottom-left (south-west) pixel. `save_world` writes `texture.png` + `height.npy`
 (north up) + `world.toml`; `load_world_folder` reads such a folder.
+
+Cache
+-----
+A generated area is the same for the same arguments, and takes 1.3-2.3 s to make: every process
+that flies over it (a vehicle's, the ground station's, each `sfly` command) used to make it
+again. `firefighter_area` keeps what it made in `~/.cache/sfly-hil/worlds` (`SFLY_WORLD_CACHE`:
+another folder, or `off`), one uncompressed .npz of 40 MB per (seed, grid, margin), named by a
+hash of those and of this module's and bridge/world.py's source, NumPy's and OpenCV's versions,
+so a changed generator never reads an old world. A file that does not read back whole (a
+killed writer's, a corrupt one) is made again and replaced; a cache that cannot be written
+(read-only, disk full) is passed by. Delete the folder to reclaim the space.
 """
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
+import os
+import tempfile
 import tomllib
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from bridge import world as _world_module
 from bridge.world import World, WorldError
+
+log = logging.getLogger(__name__)
+WORLD_CACHE_ENV = "SFLY_WORLD_CACHE"
 
 __all__ = ["firefighter_area", "load_world", "save_world", "load_world_folder", "nadir_view",
            "corner_count", "AREA_SIZE_M", "AREA_SW_NED", "TAKEOFF_NED", "TALLEST_M"]
@@ -248,18 +267,97 @@ def _shadow(h: np.ndarray, m: float, factor: int = 4) -> np.ndarray:
 # the firefighter training area
 # ---------------------------------------------------------------------------------------
 
-def firefighter_area(seed: int = 1, m_per_px: float = 0.02, margin_m: float = 10.0) -> World:
+def firefighter_area(seed: int = 1, m_per_px: float = 0.02, margin_m: float = 10.0, *, cache: bool = True) -> World:
     """The default world: the firefighters' training area of paper Fig. 19 (see module doc).
 
     Deterministic in `seed` (one numpy Generator). m_per_px is the grid spacing of both
     the height map and the orthophoto; margin_m the open ground around the 42 m x 32 m
-    area on each side."""
+    area on each side. `cache`: read it from / keep it in the world cache (module doc)."""
+    _check_area_args(m_per_px, margin_m)
+    path = _cache_path(seed, m_per_px, margin_m) if cache else None
+    if path is not None:
+        w = _read_cached(path, m_per_px)
+        if w is not None:
+            return w
+    w = _make_area(seed, m_per_px, margin_m)
+    if path is not None:
+        _write_cached(path, w)
+    return w
+
+
+def _check_area_args(m_per_px: float, margin_m: float) -> None:
     if not (m_per_px > 0 and math.isfinite(m_per_px)):
         raise WorldError(f"firefighter_area: m_per_px = {m_per_px} must be positive")
     if not (margin_m >= 0 and math.isfinite(margin_m)):
         raise WorldError(f"firefighter_area: margin_m = {margin_m} must be >= 0")
     if m_per_px > 0.1:
         raise WorldError(f"firefighter_area: m_per_px = {m_per_px} is too coarse for its 0.24 m walls (max 0.1)")
+
+
+def world_cache_dir() -> Path | None:
+    """The world cache's folder; None when it is off (SFLY_WORLD_CACHE=off)."""
+    v = os.environ.get(WORLD_CACHE_ENV)
+    if v is not None:
+        return None if v.strip().lower() in ("", "off", "0", "no") else Path(v).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "sfly-hil" / "worlds"
+
+
+_source_digest: str | None = None
+
+
+def _cache_path(seed, m_per_px: float, margin_m: float) -> Path | None:
+    """The cache file of these arguments, None if the cache is off or the seed is not a plain int."""
+    global _source_digest
+    folder = world_cache_dir()
+    if folder is None or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        return None
+    if _source_digest is None:
+        h = hashlib.sha256()
+        for f in (__file__, _world_module.__file__):
+            h.update(Path(f).read_bytes())
+        h.update(f"numpy {np.__version__} opencv {cv2.__version__}".encode())
+        _source_digest = h.hexdigest()
+    key = hashlib.sha256(f"{_source_digest} {int(seed)} {float(m_per_px)!r} {float(margin_m)!r}".encode()).hexdigest()
+    return folder / f"firefighter-s{int(seed)}-{key[:20]}.npz"
+
+
+def _read_cached(path: Path, m_per_px: float) -> World | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            h, t, meta = z["height_m"], z["texture"], z["meta"]
+        if h.dtype != np.float32 or t.dtype != np.uint8 or meta.shape != (3,) or float(meta[0]) != float(m_per_px):
+            raise ValueError("not a cached world of these arguments")
+        return World(height_m=h, texture=t, m_per_px=float(meta[0]), north0_m=float(meta[1]), east0_m=float(meta[2]))
+    except FileNotFoundError:
+        return None
+    except Exception as exc:                 # a cut or corrupt file: made again below, and replaced
+        log.info("world cache: %s unreadable (%s): making the world again", path, " ".join(str(exc).split()) or
+                 type(exc).__name__)
+        return None
+
+
+def _write_cached(path: Path, w: World) -> None:
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".part")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, height_m=w.height_m, texture=w.texture,
+                     meta=np.array([w.m_per_px, w.north0_m, w.east0_m], dtype=float))
+        os.replace(tmp, path)                # whole or not there: readers never see a part
+        tmp = None
+    except OSError as exc:                   # read-only, full: the world was made, the cache is passed by
+        log.debug("world cache: cannot write %s: %s", path, exc)
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def _make_area(seed, m_per_px: float, margin_m: float) -> World:
     rng = np.random.default_rng(seed)
     n0, e0 = AREA_SW_NED[0] - margin_m, AREA_SW_NED[1] - margin_m
     rows = int(round((AREA_SIZE_M[0] + 2 * margin_m) / m_per_px)) + 1

@@ -21,12 +21,12 @@ def world():
 # --- generation -------------------------------------------------------------------------
 
 def test_same_seed_same_world_other_seed_other_world(world):
-    again = firefighter_area(seed=1)
+    again = firefighter_area(seed=1, cache=False)          # made again, not read from the world cache
     assert np.array_equal(again.height_m, world.height_m)
     assert np.array_equal(again.texture, world.texture)
     assert (again.m_per_px, again.north0_m, again.east0_m) == (world.m_per_px, world.north0_m, world.east0_m)
     # another seed (on a coarser grid, to keep the test quick) changes texture and clutter
-    a, b = firefighter_area(seed=1, m_per_px=0.05), firefighter_area(seed=2, m_per_px=0.05)
+    a, b = firefighter_area(seed=1, m_per_px=0.05, cache=False), firefighter_area(seed=2, m_per_px=0.05, cache=False)
     assert a.shape == b.shape
     assert np.mean(a.texture != b.texture) > 0.9
     assert not np.array_equal(a.height_m, b.height_m)
@@ -226,6 +226,58 @@ def test_generation_arguments_are_checked():
                     ({"m_per_px": 0.5}, "too coarse"), ({"margin_m": -1.0}, "margin_m = -1.0")):
         with pytest.raises(WorldError, match=msg):
             firefighter_area(**kw)
+
+
+# --- the world cache ----------------------------------------------------------------------
+
+def test_the_cache_gives_the_world_it_would_make_and_mends_a_bad_file(tmp_path, monkeypatch, caplog):
+    import logging
+    from bridge import worldgen
+    monkeypatch.setenv(worldgen.WORLD_CACHE_ENV, str(tmp_path / "cache"))
+    made = firefighter_area(seed=3, m_per_px=0.05, cache=False)
+    first = firefighter_area(seed=3, m_per_px=0.05)                 # made and kept
+    files = list((tmp_path / "cache").iterdir())
+    assert [f.suffix for f in files] == [".npz"]                      # one file, no part left behind
+    again = firefighter_area(seed=3, m_per_px=0.05)                 # read back
+    for w in (first, again):
+        assert np.array_equal(w.height_m, made.height_m) and np.array_equal(w.texture, made.texture)
+        assert (w.m_per_px, w.north0_m, w.east0_m) == (made.m_per_px, made.north0_m, made.east0_m)
+        assert w.height_m.dtype == np.float32 and w.texture.dtype == np.uint8 and w.height_m.flags.writeable
+    again.height_m[:] = 99.0                                        # a caller's copy: the cache is not touched
+    assert np.array_equal(firefighter_area(seed=3, m_per_px=0.05).height_m, made.height_m)
+    # other arguments, other files; the margin is part of the key
+    firefighter_area(seed=3, m_per_px=0.05, margin_m=2.0)
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+    # a file cut short (a killed writer's) or overwritten: made again, said in one line, replaced
+    data = files[0].read_bytes()
+    for bad in (data[: len(data) // 3], b"garbage"):
+        files[0].write_bytes(bad)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="bridge.worldgen"):
+            w = firefighter_area(seed=3, m_per_px=0.05)
+        assert np.array_equal(w.texture, made.texture)
+        lines = [r.getMessage() for r in caplog.records]
+        assert len(lines) == 1 and "unreadable" in lines[0] and "making the world again" in lines[0], lines
+        assert files[0].read_bytes() == data
+    # off, or a folder it cannot write: the world all the same
+    monkeypatch.setenv(worldgen.WORLD_CACHE_ENV, "off")
+    assert worldgen.world_cache_dir() is None
+    assert np.array_equal(firefighter_area(seed=3, m_per_px=0.05).texture, made.texture)
+    (tmp_path / "file").write_text("not a folder")
+    monkeypatch.setenv(worldgen.WORLD_CACHE_ENV, str(tmp_path / "file" / "cache"))
+    assert np.array_equal(firefighter_area(seed=3, m_per_px=0.05).texture, made.texture)
+
+
+def test_the_cache_key_changes_with_the_generator(tmp_path, monkeypatch):
+    from bridge import worldgen
+    monkeypatch.setenv(worldgen.WORLD_CACHE_ENV, str(tmp_path))
+    a = worldgen._cache_path(1, 0.02, 10.0)
+    assert a == worldgen._cache_path(np.int64(1), 0.02, 10.0) and a.parent == tmp_path
+    assert len({a, worldgen._cache_path(2, 0.02, 10.0), worldgen._cache_path(1, 0.05, 10.0),
+                worldgen._cache_path(1, 0.02, 2.0)}) == 4
+    monkeypatch.setattr(worldgen, "_source_digest", "another generator")
+    assert worldgen._cache_path(1, 0.02, 10.0) != a
+    assert worldgen._cache_path([1, 2], 0.02, 10.0) is None          # a seed sequence: made, not kept
 
 
 # --- files ------------------------------------------------------------------------------

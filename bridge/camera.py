@@ -98,6 +98,9 @@ class CameraError(SflyError):
 
 # --------------------------------------------------------------------------- camera model
 
+_RAY_TABLES: dict[tuple, np.ndarray] = {}     # (w, h, K, dist) -> the shared ray table (0.24 s to make; not written to)
+
+
 class PinholeRadtan:
     """Pinhole camera with OpenCV's radial-tangential distortion (k1, k2, p1, p2)."""
 
@@ -141,9 +144,14 @@ class PinholeRadtan:
             r = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
             return r / np.linalg.norm(r, axis=1, keepdims=True)
         if self._rays is None:
-            v, u = np.mgrid[0:self.height, 0:self.width]
-            px = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
-            self._rays = self.unproject_rays(px).reshape(self.height, self.width, 3).astype(np.float32)
+            key = (self.width, self.height, self.K.tobytes(), self.dist.tobytes())
+            rays = _RAY_TABLES.get(key)     # (a stereo pair's two cameras, every rig of the process: one table)
+            if rays is None:
+                v, u = np.mgrid[0:self.height, 0:self.width]
+                px = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+                rays = self.unproject_rays(px).reshape(self.height, self.width, 3).astype(np.float32)
+                _RAY_TABLES[key] = rays
+            self._rays = rays
         return self._rays
 
     def ray_table(self) -> np.ndarray:

@@ -12,11 +12,15 @@ live in `bridge/worldgen.py`.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import SflyError
+
+
+_SCALARS = (float, int, np.float64, np.float32, np.int64)
 
 
 class WorldError(SflyError):
@@ -57,6 +61,8 @@ class World:
 
     def height_at(self, north_m, east_m):
         """Bilinear height (m above datum) at NED points; 0 outside the grid. Scalars or arrays."""
+        if type(north_m) in _SCALARS and type(east_m) in _SCALARS:
+            return self._height_at_point(float(north_m), float(east_m))
         n = np.asarray(north_m, dtype=float)
         e = np.asarray(east_m, dtype=float)
         r = (n - self.north0_m) / self.m_per_px
@@ -72,3 +78,19 @@ class World:
              + fr * (1 - fc) * h[r0 + 1, c0] + fr * fc * h[r0 + 1, c0 + 1])
         z = np.where(inside, z, 0.0)
         return float(z) if z.ndim == 0 else z
+
+    def _height_at_point(self, n: float, e: float) -> float:
+        """height_at of one point on Python floats (the bridge asks at every exchange): the same
+        operations in the same order as the array code, float32 heights widened exactly."""
+        r = (n - self.north0_m) / self.m_per_px
+        c = (e - self.east0_m) / self.m_per_px
+        rows, cols = self.height_m.shape
+        if not (0 <= r <= rows - 1 and 0 <= c <= cols - 1):      # (NaN too)
+            return 0.0
+        r0 = min(max(math.floor(r), 0), rows - 2)
+        c0 = min(max(math.floor(c), 0), cols - 2)
+        fr = min(max(r - r0, 0.0), 1.0)
+        fc = min(max(c - c0, 0.0), 1.0)
+        h = self.height_m
+        return ((1 - fr) * (1 - fc) * float(h[r0, c0]) + (1 - fr) * fc * float(h[r0, c0 + 1])
+                + fr * (1 - fc) * float(h[r0 + 1, c0]) + fr * fc * float(h[r0 + 1, c0 + 1]))

@@ -228,6 +228,25 @@ def test_generation_arguments_are_checked():
             firefighter_area(**kw)
 
 
+def test_one_point_is_the_array_code_to_the_bit(world):
+    """height_at of one point (Python floats: the bridge asks at every exchange) against the same
+    points through the array code: inside, on the last row and column, outside, not finite."""
+    rng = np.random.default_rng(4)
+    rows, cols = world.shape
+    n0, e0, m = world.north0_m, world.east0_m, world.m_per_px
+    pts = [(n0 + rng.uniform(-1.0, rows * m + 1.0), e0 + rng.uniform(-1.0, cols * m + 1.0)) for _ in range(20000)]
+    pts += [(n0 + (rows - 1) * m, e0 + rng.integers(cols) * m) for _ in range(500)]
+    pts += [(n0 + rng.integers(rows) * m, e0 + (cols - 1) * m) for _ in range(500)]
+    pts += [(x, e0 + 3.0) for x in (math.nan, math.inf, -math.inf, n0, n0 - 1e-12, n0 + (rows - 1) * m + 1e-9)]
+    with np.errstate(invalid="ignore"):
+        for a, b in pts:
+            ref = world.height_at(np.array([a]), np.array([b]))[0]
+            for x, y in ((a, b), (np.float64(a), np.float64(b))):
+                got = world.height_at(x, y)
+                assert type(got) is float and got == ref, (a, b)
+    assert world.height_at(2.0, 3) == world.height_at(np.array([2.0]), np.array([3.0]))[0]
+
+
 # --- the world cache ----------------------------------------------------------------------
 
 def test_the_cache_gives_the_world_it_would_make_and_mends_a_bad_file(tmp_path, monkeypatch, caplog):

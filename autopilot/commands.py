@@ -40,6 +40,7 @@ class CommandService:
         self.fcu = fcu
         self.clock_s = clock_s
         self._recent: dict[tuple, tuple[float, tuple, int]] = {}
+        self._oldest_s = math.inf          # the oldest time in _recent
         self.duplicates = 0
         self._table = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
@@ -85,6 +86,7 @@ class CommandService:
             return True
         result = self._execute(ep, msg, is_int)
         self._recent[key] = (now, params, result)
+        self._oldest_s = min(self._oldest_s, now)
         self._ack(ep, msg, result)
         return True
 
@@ -92,8 +94,11 @@ class CommandService:
         if not self._recent:               # (at every tick: nothing to forget, no clock read)
             return
         now = self.clock_s()
+        if now - self._oldest_s <= DUPLICATE_WINDOW_S:     # nothing old enough yet
+            return
         for k in [k for k, v in self._recent.items() if now - v[0] > DUPLICATE_WINDOW_S]:
             del self._recent[k]
+        self._oldest_s = min((v[0] for v in self._recent.values()), default=math.inf)
 
     @staticmethod
     def _params(msg, is_int: bool) -> tuple:

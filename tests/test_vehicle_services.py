@@ -169,6 +169,27 @@ def test_arming_checks_force_and_duplicates():
     assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, NAN) == mavlink.MAV_RESULT_DENIED
 
 
+def test_a_retransmission_is_a_duplicate_only_inside_its_window():
+    """COMMAND_LONG with confirmation > 0 and the same parameters within DUPLICATE_WINDOW_S of the
+    first is answered again, not carried out again; after the window it is a new command, and the
+    remembered commands are forgotten (on the service's clock, here a test's)."""
+    from autopilot.commands import DUPLICATE_WINDOW_S
+    g = Gcs(dataclasses.replace(Scenario(), plan=()))
+    now = [100.0]
+    g.fcu.commands.clock_s = lambda: now[0]
+    g.step(1.0)
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    now[0] += 0.5 * DUPLICATE_WINDOW_S
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=1) == 0
+    assert g.fcu.commands.duplicates == 1 and g.texts().count("Armed") <= 1
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0) == 0 and not g.fcu.commander.armed
+    now[0] += 2.0 * DUPLICATE_WINDOW_S                       # the disarm and the arm both old now
+    g.step(0.1)
+    assert g.fcu.commands._recent == {}
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, confirmation=1) == 0
+    assert g.fcu.commands.duplicates == 1 and g.fcu.commander.armed     # carried out: not a duplicate
+
+
 def test_message_intervals_per_link():
     g = Gcs()
     g.step(0.5)

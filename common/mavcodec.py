@@ -30,12 +30,14 @@ class _Layout:
     """One message type's wire layout: the struct, the fields in wire order (for packing) and
     in declaration order with their positions in the unpacked tuple (for decoding)."""
 
-    __slots__ = ("cls", "msgid", "crc_extra", "unpacker", "size", "wire", "wire_args", "fields", "plain", "base")
+    __slots__ = ("cls", "msgid", "crc_extra", "crc_extra_b", "unpacker", "size", "wire", "wire_args", "fields",
+                 "plain", "plain_names", "base")
 
     def __init__(self, cls) -> None:
         self.cls = cls
         self.msgid = cls.id
         self.crc_extra = cls.crc_extra
+        self.crc_extra_b = bytes((cls.crc_extra,))
         self.unpacker = cls.unpacker
         self.size = cls.unpacker.size
         if not _standard_init(cls):
@@ -61,6 +63,8 @@ class _Layout:
             is_bytes = isinstance(zero[start], bytes)
             self.fields.append((cls.fieldnames[i], start, 1 if is_bytes else n, is_bytes))
         self.plain = all(n == 1 and not b for _, _, n, b in self.fields)
+        # plain: every field one item, so the unpacked tuple is the fields in wire order
+        self.plain_names = tuple(name for name, _ in self.wire) if self.plain else ()
         self.base = {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
                      "_instances": None, "_instance_field": cls.instance_field,
                      "_instance_offset": cls.instance_offset}
@@ -189,26 +193,27 @@ def crc_ok(frame: bytearray) -> bool:
 def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
     """The message ``MAVLink.decode(frame)`` returns for a whole unsigned MAVLink 2 frame whose
     CRC checks; None for anything else (pymavlink then decodes it, or says why not)."""
-    if len(frame) < 12 or frame[0] != _MAGIC_V2 or frame[2] or frame[3]:
+    n = len(frame)
+    if n < 12 or frame[0] != _MAGIC_V2 or frame[2] or frame[3]:
         return None
     mlen = frame[1]
-    if mlen != len(frame) - 12:
+    if mlen != n - 12:
         return None
     msgid = frame[7] | frame[8] << 8 | frame[9] << 16
     lay = _by_id.get(msgid) if msgid in _by_id else _layout_for_id(msgid)
     if lay is None:
         return None
     crc = frame[-2] | frame[-1] << 8
-    if _crc16(bytes((lay.crc_extra,)), _crc16(bytes(frame[1:-2]), 0xFFFF)) != crc:
+    if _crc16(lay.crc_extra_b, _crc16(frame[1:-2], 0xFFFF)) != crc:
         return None
-    payload = frame[10:-2]
     size = lay.size
-    if mlen < size:
-        payload = payload + bytes(size - mlen)
-    elif mlen > size:
-        payload = payload[:size]
     try:
-        t = lay.unpacker.unpack(payload)
+        if mlen == size:
+            t = lay.unpacker.unpack_from(frame, 10)
+        elif mlen < size:
+            t = lay.unpacker.unpack(frame[10:-2] + bytes(size - mlen))
+        else:
+            t = lay.unpacker.unpack_from(frame, 10)          # (the extra bytes are not read)
     except struct.error:
         return None
     cls = lay.cls
@@ -216,8 +221,7 @@ def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
     d = m.__dict__
     d.update(lay.base)
     if lay.plain:
-        for name, start, _, _ in lay.fields:
-            d[name] = t[start]
+        d.update(zip(lay.plain_names, t))
     else:
         for name, start, n, is_bytes in lay.fields:
             if is_bytes:
@@ -229,5 +233,11 @@ def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
     d["_msgbuf"] = frame
     d["_payload"] = frame[6:-2]             # sic: pymavlink's decode slices from 6 for MAVLink 2 too
     d["_crc"] = crc
-    d["_header"] = _Header(msgid, 0, 0, mlen, frame[4], frame[5], frame[6])
+    h = _new(_Header)                       # (MAVLink_header.__init__'s seven attributes, without the call)
+    h.__dict__.update(mlen=mlen, seq=frame[4], srcSystem=frame[5], srcComponent=frame[6], msgId=msgid,
+                      incompat_flags=0, compat_flags=0)
+    d["_header"] = h
     return m
+
+
+_new = object.__new__

@@ -262,10 +262,12 @@ class MavEndpoint:
         search = _MAGIC.search
         self._rx_pending = False
         while pos < n:
-            found = search(buf, pos)
-            start = found.start() if found is not None else n
-            if start > pos:                                # skip to the magic byte
-                garbage += max(0, start - max(pos, bad_until))
+            if buf[pos] in _MAGICS:                        # (the usual case: a frame right where the last ended)
+                start = pos
+            else:
+                found = search(buf, pos)
+                start = found.start() if found is not None else n
+                garbage += max(0, start - max(pos, bad_until))     # skip to the magic byte
                 pos = start
                 if found is None:
                     break

@@ -141,7 +141,10 @@ def pack(mav: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> bytes | None:
         return None
     frame, payload, crc = _frame(mav, lay, payload)
     d["_payload"] = payload
-    d["_header"] = _Header(lay.msgid, 0, 0, len(payload), mav.seq, mav.srcSystem, mav.srcComponent)
+    h = _new(_Header)
+    h.__dict__.update(mlen=len(payload), seq=mav.seq, srcSystem=mav.srcSystem, srcComponent=mav.srcComponent,
+                      msgId=lay.msgid, incompat_flags=0, compat_flags=0)
+    d["_header"] = h
     d["_msgbuf"] = bytearray(frame)
     d["_crc"] = crc
     return frame

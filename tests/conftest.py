@@ -168,12 +168,22 @@ SHARED_RECORDINGS = {"team_recording", "other_world", "team_map"}
 
 
 def pytest_configure(config):
-    """The closed loop's numba kernels compiled (or loaded from numba's cache) once, in the
-    controller before the workers start: on a clean clone the first compile takes seconds, and
-    it would otherwise fall inside whichever test or spawned process builds an FCU first."""
+    """The closed loop's and the renderer's numba kernels compiled (or loaded from numba's cache)
+    once, in the controller before the workers start, the renderer's in a process beside it: on
+    a clean clone the first compiles take ~10 s and ~35 s, and they would otherwise fall inside
+    whichever tests or spawned processes build an FCU or a camera first, each of those started
+    together compiling them again (the team recording's three vehicles, the other worker's)."""
     if not hasattr(config, "workerinput"):
         from tools.warm import warm_up_kernels
-        warm_up_kernels()
+        renderer = subprocess.Popen([sys.executable, "-c", "from tools.warm import warm_up_renderer; warm_up_renderer()"],
+                                    cwd=ROOT)
+        try:
+            warm_up_kernels()
+            renderer.wait(timeout=900)
+        finally:
+            if renderer.poll() is None:
+                renderer.kill()
+                renderer.wait()
 
 
 def pytest_collection_modifyitems(items):

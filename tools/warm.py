@@ -2,11 +2,13 @@
 
     python -m tools.warm
 
-The LLP (autopilot/llp_kernels.py), the flight dynamics' state (bridge/fdm.py) and the
-companion's EKF step (companion/ekf.py). Each part also warms its own kernels when it is built,
-so nothing compiles inside a tick; this does it for all of them up front, e.g. before a test
-suite spawns processes on a clean clone (the first compile takes seconds, a cache load
-milliseconds). Quiet; exit 0.
+The LLP (autopilot/llp_kernels.py), the flight dynamics' state (bridge/fdm.py), the
+companion's EKF step (companion/ekf.py) and the cameras' renderer (bridge/camera.py). Each part
+also warms its own kernels when it is built, so nothing compiles inside a tick; this does it for
+all of them up front, e.g. before a test suite spawns processes on a clean clone: the first
+compile takes ~10 s for the loop and the filter and ~35 s for the renderer, a cache load
+milliseconds, and processes that start together before the cache is written each compile it
+(a three-vehicle recording's three). Quiet; exit 0.
 """
 from __future__ import annotations
 
@@ -47,8 +49,21 @@ def warm_up_kernels() -> None:
     ekf.warm_up()
 
 
+def warm_up_renderer() -> None:
+    """The renderer's and the exposure's kernels, over a small world of the generated worlds'
+    types (float32 heights, uint8 texture): the types, not the sizes, choose what compiles."""
+    import numpy as np
+    from bridge import camera
+    from bridge.world import World
+    rng = np.random.default_rng(0)
+    w = World(height_m=(rng.random((96, 80)) * 3.0).astype(np.float32),
+              texture=rng.integers(18, 238, (96, 80)).astype(np.uint8), m_per_px=0.05)
+    camera.warm_up(camera.HeightFieldRenderer(w))
+
+
 def main(argv=None) -> int:
     warm_up_kernels()
+    warm_up_renderer()
     return 0
 
 

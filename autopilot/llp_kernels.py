@@ -4,8 +4,9 @@ rate control, allocation and rotor-failure detection on preallocated float64 arr
 Each kernel is the plain-float Python it replaced, operation for operation and in the same order
 (numba neither reorders nor fuses floating-point operations without fastmath, and its min / max
 are written out here with Python's semantics for ties and signed zeros), so the results are the
-same to the bit; the two matrix products, which NumPy gave to BLAS, are written out in the order
-and with the fused multiply-adds of OpenBLAS's kernels (see below). The classes (AttitudeEstimator, PositionEstimator,
+same to the bit; the matrix products NumPy gave to BLAS (the allocation's, the detector's and the
+position covariance's) are written out in the order and with the fused multiply-adds of
+OpenBLAS's kernels (see below). The classes (AttitudeEstimator, PositionEstimator,
 AttitudeController, Mixer, RotorFailureDetector) keep their state in these arrays and call the
 kernels one by one; the FCU calls the fused `llp_estimate` and `llp_control`, two calls a tick
 instead of some forty Python calls.
@@ -235,6 +236,25 @@ def _wrench(B, f, out):
         out[i] = y
 
 
+@njit(cache=True)
+def pos_propagate_cov(P, F, Q):
+    """P[a] = F @ P[a] @ F.T + Q for the position estimator's three axes (3 x 3 each): NumPy's
+    gemm for 3 x 3 products (OpenBLAS's kernel, found against NumPy and checked on 20,000 random
+    products: tests/test_llp_kernels.py) accumulates k = 0, 1, 2 with fused multiply-adds from
+    the first product, for F @ P and for (F @ P) @ F.T alike; Q is added after, as the array sum."""
+    T = np.empty((3, 3))
+    for a in range(3):
+        Pa = P[a]
+        for i in range(3):
+            f0, f1, f2 = F[i, 0], F[i, 1], F[i, 2]
+            for j in range(3):
+                T[i, j] = fma(f2, Pa[2, j], fma(f1, Pa[1, j], f0 * Pa[0, j]))
+        for i in range(3):
+            t0, t1, t2 = T[i, 0], T[i, 1], T[i, 2]
+            for j in range(3):
+                Pa[i, j] = fma(t2, F[j, 2], fma(t1, F[j, 1], t0 * F[j, 0])) + Q[i, j]
+
+
 # ------------------------------------------------------------------ allocation
 @njit(inline="always")
 def _within(f, lo, hi):
@@ -449,6 +469,7 @@ def warm_up(att_est, pos_est, att_ctl, mixer, detector) -> None:
     its simulator, so that the wait is never inside a tick (a free-running bridge would count
     those exchanges late)."""
     ae, pe, hist = att_est.s.copy(), pos_est.s.copy(), pos_est.hist.copy()
+    pos_propagate_cov(pos_est.P.copy(), np.eye(3), np.zeros((3, 3)))
     ae[AE_Q] = 1.0
     llp_estimate(ae, att_est.gv, pe, hist, 0.0, 0.0, 0.0, 0.0, 0.0, -G, 0.001)
     n = mixer.n

@@ -155,10 +155,9 @@ class PositionEstimator:
             self._fq_key = key
             self._F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
             self._Q = np.diag([0.25 * self._q_a * dt ** 3, self._q_a * dt, self._q_b * dt])
-        F = self._F
-        # the three axes' F P F^T in one stacked product: NumPy's matmul takes each slice to BLAS's
-        # gemm as the per-axis products did, so the same values to the bit
-        self.P[:] = F @ self.P @ F.T + self._Q
+        # the three axes' F P F^T + Q compiled, in the order and with the fused multiply-adds of
+        # the BLAS gemm NumPy used (autopilot.llp_kernels.pos_propagate_cov): the same values to the bit
+        LK.pos_propagate_cov(self.P, self._F, self._Q)
 
     def reset_position(self, p_meas_ned_m, sigma_m) -> None:
         """Start at a position, at rest (a first fix, or a source whose frame has jumped)."""

@@ -2,11 +2,12 @@
 
 The references below are that Python (as it was in autopilot/ before the kernels), run on
 random inputs beside the compiled parts: every output compared with ==, not approximately. Its
-two matrix products went to NumPy's OpenBLAS, whose rounding depends on the kernel OpenBLAS picks
+matrix products went to NumPy's OpenBLAS, whose rounding depends on the kernel OpenBLAS picks
 for the CPU; the kernels write them out in the order of the one picked here (Haswell's, on this
 AMD EPYC), so the references use the kernels' products (the same bits on every machine) and
-test_the_two_products_are_numpys_blas_to_the_bit holds them to NumPy's where OpenBLAS runs that
-kernel."""
+test_the_two_products_are_numpys_blas_to_the_bit and
+test_the_covariance_products_are_numpys_blas_to_the_bit hold them to NumPy's where OpenBLAS runs
+that kernel."""
 from __future__ import annotations
 
 import math
@@ -379,11 +380,12 @@ def test_the_two_products_are_numpys_blas_to_the_bit():
 
 def _ref_fusion(P, p, v, b, q_a, q_b, dt, h, z, x_then, sigma, gate_sd):
     """PositionEstimator's covariance propagation and fusion as they were, on NumPy: per axis
-    F P F^T + Q, K = P[:, h] / S, P - outer(K, P[h, :])."""
+    F P F^T + Q (its products the kernel's, which are NumPy's where OpenBLAS runs Haswell's
+    kernels: test_the_covariance_products_are_numpys_blas_to_the_bit), K = P[:, h] / S,
+    P - outer(K, P[h, :])."""
     F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
     Q = np.diag([0.25 * q_a * dt ** 3, q_a * dt, q_b * dt])
-    for i in range(3):
-        P[i] = F @ P[i] @ F.T + Q
+    LK.pos_propagate_cov(P, F, Q)
     for i in range(3):
         Pi = P[i]
         S = Pi[h, h] + sigma[i] ** 2
@@ -425,3 +427,23 @@ def test_the_position_fusion_is_the_numpy_one_to_the_bit():
         assert pe.P.tolist() == P.tolist()
         assert list(pe.p_ned_m) == p and list(pe.v_ned_mps) == v and pe.s[LK.PE_B:LK.PE_B + 3].tolist() == b
     assert 100 < rejected < 6000          # the gates were met both ways
+
+
+def test_the_covariance_products_are_numpys_blas_to_the_bit():
+    """The position estimator's F P F^T + Q written out (autopilot.llp_kernels.pos_propagate_cov)
+    against NumPy's stacked `F @ P @ F.T + Q` and its per-axis products, for the time steps the
+    fusions see and others, covariances from 1e-4 to 1e2, where OpenBLAS runs Haswell's kernels."""
+    core = _openblas_core()
+    if core != "Haswell":
+        pytest.skip(f"NumPy's OpenBLAS runs its {core or 'unknown'} kernels here, not Haswell's")
+    rng = np.random.default_rng(13)
+    for _ in range(20000):
+        dt = float(rng.choice([0.001, 0.01, 0.02, rng.uniform(0.001, 0.5)]))
+        F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
+        Q = np.diag([0.25 * 0.1 * dt ** 3, 0.1 * dt, 1e-4 * dt])
+        M = rng.normal(size=(3, 3, 3))
+        P = M @ np.transpose(M, (0, 2, 1)) * rng.choice([1e-4, 1.0, 100.0])
+        got = P.copy()
+        LK.pos_propagate_cov(got, F, Q)
+        assert got.tolist() == (F @ P @ F.T + Q).tolist()
+        assert got.tolist() == [(F @ P[i] @ F.T + Q).tolist() for i in range(3)]

@@ -48,6 +48,7 @@ from common.clock import Every
 from common.config import SensorSwitches
 from common.errors import SflyError
 from common.mavlink_io import MavEndpoint
+from common.rotations import norm_f
 from common.sched import thread_fifo
 
 _HIL_SENSOR = mavlink.MAVLink_hil_sensor_message
@@ -238,7 +239,7 @@ class HilBridge:
         f = st.f_frd_mps2
         q = st.q_wxyz
         w = st.omega_frd_rps
-        speed = np.linalg.norm(v) * 100
+        speed = norm_f(v.tolist()) * 100
         # specific force -> milli-g, m/s -> cm/s, m -> mm
         return (t, [float(x) for x in q], float(w[0]), float(w[1]), float(w[2]),
                 int(round(st.lat_deg * 1e7)), int(round(st.lon_deg * 1e7)), int(round(st.alt_amsl_m * 1000)),

@@ -29,6 +29,16 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 qmul, qconj = quat_multiply, quat_conjugate        # the filter's short names
 
 
+def norm_f(v) -> float:
+    """np.linalg.norm of a short vector on plain floats: NumPy takes it as sqrt(v.dot(v)), and
+    BLAS's dot of a few elements sums the squares one after the other without fused multiply-adds
+    (tests/test_math.py holds the two equal where OpenBLAS runs Haswell's kernels)."""
+    s = 0.0
+    for x in v:
+        s += x * x
+    return math.sqrt(s)
+
+
 def skew(v) -> np.ndarray:
     """[v]x: skew(a) @ b = a x b."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
@@ -92,8 +102,9 @@ def dcm_to_quat(R: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+    n = norm_f(q)
+    sign = 1.0 if q[0] >= 0 else -1.0
+    return np.array([q[0] / n * sign, q[1] / n * sign, q[2] / n * sign, q[3] / n * sign])
 
 
 def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:

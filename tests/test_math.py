@@ -116,3 +116,29 @@ def test_rotations_agree_with_gtsam():
             assert np.allclose(quat_to_dcm(qexp(r)), R, atol=1e-12)
             assert np.allclose(qlog(qexp(r)), gtsam.Rot3.Logmap(gtsam.Rot3(R)), atol=1e-9)
             assert np.allclose(so3_left_jacobian(r), gtsam.Rot3.ExpmapDerivative(-r), atol=1e-9)
+
+
+def test_norm_f_is_numpys_norm_to_the_bit():
+    """common.rotations.norm_f (the 1 kHz code's) against np.linalg.norm on 3- and 4-vectors of
+    every scale, and dcm_to_quat's unit quaternion against the NumPy expression it replaced, where
+    OpenBLAS runs Haswell's kernels (elsewhere NumPy's dot may round otherwise)."""
+    from test_llp_kernels import _openblas_core
+    from common.rotations import norm_f
+    core = _openblas_core()
+    if core != "Haswell":
+        pytest.skip(f"NumPy's OpenBLAS runs its {core or 'unknown'} kernels here, not Haswell's")
+    rng = np.random.default_rng(17)
+    for n in (3, 4):
+        for _ in range(30000):
+            v = rng.normal(size=n) * rng.choice([1e-6, 1e-3, 1.0, 1e3, 1e6])
+            assert norm_f(v.tolist()) == np.linalg.norm(v) == norm_f(v)
+    for _ in range(5000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = quat_to_dcm(q)
+        tr = R[0, 0] + R[1, 1] + R[2, 2]
+        got = dcm_to_quat(R)
+        s = 2.0 * math.sqrt(tr + 1.0) if tr > 0 else None
+        if s is not None:                                  # the branch the HLP's attitudes take
+            raw = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+            assert got.tolist() == (raw / np.linalg.norm(raw) * (1.0 if raw[0] >= 0 else -1.0)).tolist()

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from airframes.spec import MocapNoise
-from common.rotations import quat_multiply
+from common.rotations import norm_f, quat_multiply
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,7 @@ class MotionCapture:
     def sample(self, p_ned_m, q_wxyz) -> MocapReading:
         n = self._rng.standard_normal(6)
         p = tuple(float(p_ned_m[i]) + self._sp * float(n[i]) for i in range(3))
-        dq = np.array([1.0, 0.5 * self._sa * n[3], 0.5 * self._sa * n[4], 0.5 * self._sa * n[5]])
-        q = quat_multiply(np.asarray(q_wxyz, dtype=float), dq / np.linalg.norm(dq))
+        d = [1.0, 0.5 * self._sa * float(n[3]), 0.5 * self._sa * float(n[4]), 0.5 * self._sa * float(n[5])]
+        m = norm_f(d)                      # (np.linalg.norm's value on floats)
+        q = quat_multiply(np.asarray(q_wxyz, dtype=float), np.array([d[0] / m, d[1] / m, d[2] / m, d[3] / m]))
         return MocapReading(p, tuple(float(v) for v in q))

@@ -5,6 +5,7 @@ calls them "AMSL" as PX4 SITL does. Angles in degrees unless a name says rad.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -103,15 +104,21 @@ class LocalNed:
         return self.c_ned_ecef @ ned_from_ecef_matrix(lat_deg, lon_deg).T
 
 
+@functools.lru_cache(maxsize=64)
+def _frame_at(lat0_deg: float, lon0_deg: float, alt0_m: float) -> LocalNed:
+    """The LocalNed of an origin, made once (the FCU converts at its home 50 times a second)."""
+    return LocalNed(lat0_deg, lon0_deg, alt0_m)
+
+
 def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float,
                     lat0_deg: float, lon0_deg: float, alt0_m: float) -> np.ndarray:
     """NED position (m) of a geodetic point in the frame with origin (lat0, lon0, alt0)."""
-    return LocalNed(lat0_deg, lon0_deg, alt0_m).ned_from_geodetic(lat_deg, lon_deg, alt_m)
+    return _frame_at(float(lat0_deg), float(lon0_deg), float(alt0_m)).ned_from_geodetic(lat_deg, lon_deg, alt_m)
 
 
 def ned_to_geodetic(p_ned_m, lat0_deg: float, lon0_deg: float, alt0_m: float) -> tuple[float, float, float]:
     """(lat_deg, lon_deg, alt_m) of a NED position in the frame with origin (lat0, lon0, alt0)."""
-    return LocalNed(lat0_deg, lon0_deg, alt0_m).geodetic_from_ned(p_ned_m)
+    return _frame_at(float(lat0_deg), float(lon0_deg), float(alt0_m)).geodetic_from_ned(p_ned_m)
 
 
 def offset_geodetic(lat_deg: float, lon_deg: float, alt_m: float, d_ned_m) -> tuple[float, float, float]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 
 from common.rotations import dcm_to_quat
 
@@ -124,6 +123,6 @@ class PositionController:
         nx = math.sqrt(xb[0] ** 2 + xb[1] ** 2 + xb[2] ** 2)
         xb = (xb[0] / nx, xb[1] / nx, xb[2] / nx)
         yb = (zb[1] * xb[2] - zb[2] * xb[1], zb[2] * xb[0] - zb[0] * xb[2], zb[0] * xb[1] - zb[1] * xb[0])
-        # columns xb, yb, zb form R_world_body
-        R = np.array([[xb[0], yb[0], zb[0]], [xb[1], yb[1], zb[1]], [xb[2], yb[2], zb[2]]])
-        return tuple(float(v) for v in dcm_to_quat(R))
+        # columns xb, yb, zb form R_world_body (rows of floats: dcm_to_quat's arithmetic is the same on them)
+        R = ((xb[0], yb[0], zb[0]), (xb[1], yb[1], zb[1]), (xb[2], yb[2], zb[2]))
+        return tuple(dcm_to_quat(R).tolist())

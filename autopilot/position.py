@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-
 from common.rotations import dcm_to_quat
 
 G = 9.80665

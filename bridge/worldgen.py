@@ -73,10 +73,10 @@ killed writer's, a corrupt one) is made again and replaced; a cache that cannot 
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import math
 import os
-import tempfile
 import tomllib
 from pathlib import Path
 
@@ -85,6 +85,8 @@ import numpy as np
 
 from bridge import world as _world_module
 from bridge.world import World, WorldError
+from common.errors import SflyError
+from common.files import atomic_write
 
 log = logging.getLogger(__name__)
 WORLD_CACHE_ENV = "SFLY_WORLD_CACHE"
@@ -338,23 +340,13 @@ def _read_cached(path: Path, m_per_px: float) -> World | None:
 
 
 def _write_cached(path: Path, w: World) -> None:
-    tmp = None
+    buf = io.BytesIO()
+    np.savez(buf, height_m=w.height_m, texture=w.texture, meta=np.array([w.m_per_px, w.north0_m, w.east0_m], dtype=float))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".part")
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, height_m=w.height_m, texture=w.texture,
-                     meta=np.array([w.m_per_px, w.north0_m, w.east0_m], dtype=float))
-        os.replace(tmp, path)                # whole or not there: readers never see a part
-        tmp = None
-    except OSError as exc:                   # read-only, full: the world was made, the cache is passed by
-        log.debug("world cache: cannot write %s: %s", path, exc)
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+        atomic_write(path, buf.getvalue(), fsync=False)      # whole or not there: readers never see a part
+    except (OSError, SflyError) as exc:      # read-only, full: the world was made, the cache is passed by
+        log.debug("world cache: %s", exc)
 
 
 def _make_area(seed, m_per_px: float, margin_m: float) -> World:

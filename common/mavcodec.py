@@ -211,12 +211,10 @@ def decode(frame: bytearray) -> mavlink.MAVLink_message | None:
         return None
     size = lay.size
     try:
-        if mlen == size:
-            t = lay.unpacker.unpack_from(frame, 10)
-        elif mlen < size:
+        if mlen < size:                                        # trimmed trailing zeros put back
             t = lay.unpacker.unpack(frame[10:-2] + bytes(size - mlen))
-        else:
-            t = lay.unpacker.unpack_from(frame, 10)          # (the extra bytes are not read)
+        else:                                                  # (bytes beyond the layout are not read)
+            t = lay.unpacker.unpack_from(frame, 10)
     except struct.error:
         return None
     cls = lay.cls
